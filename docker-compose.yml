@@ -6,9 +6,11 @@
 #   export AFM_OPERATOR_TOKEN="$(python3 -c 'import secrets; print(secrets.token_urlsafe(32))')"
 #   docker compose up --build
 #
-# then open http://localhost:8080 (the UI) or http://localhost:8000/docs (the API).
-# Both ports are published on this machine only: anyone who reaches the UI
-# acts with the operator token.
+# then open the one-time login link `docker compose logs frontend` shows (the
+# UI, logged in as operator), or http://localhost:8080 to watch (log in with the
+# token to operate), or http://localhost:8000/docs (the API).
+# Both ports are published on this machine only; who can do what is in
+# docs/threat-model.md.
 name: afm
 
 services:
@@ -19,6 +21,8 @@ services:
     image: afm-backend:0.1.0
     # the Dockerfile's command: afm serve --host 0.0.0.0 --port 8000 --data /data
     # (with AFM_OPERATOR_TOKEN read from the secret below)
+    environment:
+      AFM_ALLOWED_HOSTS: backend  # the UI container reaches it by its service name (the Host allow-list)
     secrets:
       - operator_token
     volumes:
@@ -49,6 +53,7 @@ services:
       - http://backend:8000
       - --token-file
       - /run/secrets/operator_token
+      - --login-link  # the UI reads the token only to redeem its one-time link
     secrets:
       - operator_token
     ports:

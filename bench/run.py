@@ -13,6 +13,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # one-core figures
 
+import bench_security
 import bench_service
 import bench_simulation
 import bench_studies
@@ -79,6 +80,18 @@ def main() -> None:
         f"paper-preset synthesis job: {y['deadline_misses']} (worst lateness since the service started, "
         f"telemetry runs included: {y['worst_lateness_s'] * 1e3:.1f} ms)"
     )
+    sec = bench_security.main(quick)
+    for name, what in (
+        ("idle", "no attacker"),
+        ("client_cap", "the telemetry client cap reached at 1 kHz (as many again refused and retrying)"),
+        ("full_attack", "4+4 connections posting 30 MB bodies, 200 telemetry clients at 1 kHz, 50 slowloris"),
+    ):
+        r = sec[name]
+        say(
+            f"- retract at 20 Hz for {sec['window_s']:.0f} s, {what}: {r['answered_200']}/{r['retracts']} answered, "
+            f"latency p50 {r['latency_p50_ms']:.1f} ms, p99 {r['latency_p99_ms']:.1f} ms, max "
+            f"{r['latency_max_ms']:.1f} ms; audit {r['audit']}; loop deadline misses {r['deadline_misses']}"
+        )
     u = bench_ui.main(quick)
     c = u["click_to_command_ms"]
     say(

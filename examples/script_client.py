@@ -67,7 +67,9 @@ async def main() -> None:
     watcher = asyncio.create_task(watch(args.url, stop))
     with httpx.Client(base_url=args.url, headers=headers, timeout=30) as api:
         print("health:", api.get("/api/health").json()["status"])
-        api.post("/api/lease").raise_for_status()
+        lease = api.post("/api/lease")
+        lease.raise_for_status()
+        api.headers["X-AFM-Lease"] = lease.json()["lease_id"]  # binds the next commands to this lease
         print("landing ...")
         api.post("/api/loop/land", json={"protocol": "protocol-iii"}).raise_for_status()
         st = await asyncio.to_thread(wait_mode, api, {"in_contact_region", "fault"}, 120)

@@ -7,8 +7,14 @@ thread and runs widget callbacks in its thread pool, and those callbacks
 only hand work to the asyncio loop (:mod:`afm_ui.commands`).
 
 Each browser tab gets its own GUI (``client.gui``): its own operator name
-for the control lease, its own enabled/disabled controls, notifications
+for the control lease, its own login (a tab is a viewer until it logs in
+with the operator token), its own enabled/disabled controls, notifications
 and downloads. The 3D probe is the server's, the same for every tab.
+
+Every HTTP request and WebSocket handshake passes :mod:`afm_ui.http_guard`
+(Host allow-list, Origin check, frame protection, one-time login links).
+The operator token the UI may read at start (``config.token``) serves only
+to log in the tab that opens a one-time login link; tabs never share it.
 """
 
 from __future__ import annotations
@@ -26,11 +32,13 @@ import viser
 
 from afm_shared.schemas import EventMsg, StateMsg, TelemetryFrame, TelemetryHello
 
-from .backend_client import BackendClient, BackendError, stream_telemetry
+from .backend_client import BackendClient, BackendError, Session, stream_telemetry
 from .commands import Commands
+from .http_guard import Guard, LoginLinks, default_allowed_hosts, guarded_serve, handshake_request
 from .panels.controls import ControlsPanel, add_controls_panel, add_retract_button
 from .panels.designs import DesignsPanel, add_designs_panel
 from .panels.live_plots import LivePlots, add_live_plots
+from .panels.login import LoginPanel, add_login_panel
 from .panels.probe_scene import ProbeScene, add_probe_scene
 from .panels.status import StatusPanel, add_status_panel
 from .panels.sweeps import SweepsPanel, add_sweeps_panel
@@ -49,7 +57,9 @@ class UIConfig:
     backend_url: str = "http://127.0.0.1:8000"
     host: str = "127.0.0.1"
     port: int = 8080
-    token: str | None = None
+    token: str | None = None  # only to redeem one-time login links (login_links)
+    allowed_hosts: tuple[str, ...] = ()  # Host names besides loopback and --host (``name`` or ``name:port``)
+    login_links: bool = False  # issue one-time login links (needs ``token``)
     telemetry_rate_hz: float = 1000.0
     window_s: float = 10.0
     render_hz: float = 30.0
@@ -65,6 +75,7 @@ class TabPanels:
 
     tab: Tab
     status: StatusPanel
+    login: LoginPanel
     controls: ControlsPanel
     plots: LivePlots
     sweeps: SweepsPanel
@@ -77,6 +88,7 @@ def build_tab(tab: Tab) -> TabPanels:
     gui.configure_theme(control_width="large", show_logo=False, show_share_button=False, brand_color=(28, 126, 214))
     gui.main_panel.dock_right()
     status = add_status_panel(tab)
+    login = add_login_panel(tab)
     add_retract_button(tab)
     tabs = gui.add_tab_group()
     with tabs.add_tab("Live", viser.Icon.CHART_LINE):
@@ -86,16 +98,22 @@ def build_tab(tab: Tab) -> TabPanels:
         sweeps = add_sweeps_panel(tab)
     with tabs.add_tab("Designs", viser.Icon.CPU):
         designs = add_designs_panel(tab)
-    return TabPanels(tab, status, controls, plots, sweeps, designs)
+    return TabPanels(tab, status, login, controls, plots, sweeps, designs)
 
 
 class OperatorUI:
     """Everything of one UI process once started; see :func:`serve_ui`."""
 
     def __init__(
-        self, config: UIConfig, server: viser.ViserServer, backend: BackendClient, loop: asyncio.AbstractEventLoop
+        self,
+        config: UIConfig,
+        server: viser.ViserServer,
+        backend: BackendClient,
+        loop: asyncio.AbstractEventLoop,
+        guard: Guard | None = None,
     ):
         self.config = config
+        self.guard = guard
         self.server = server
         self.backend = backend
         self.loop = loop
@@ -112,9 +130,25 @@ class OperatorUI:
     # --- viser threads ---
     def _on_connect(self, client: viser.ClientHandle) -> None:
         name = tab_name(self.config.hostname, self.config.port, client.client_id)
-        tab = Tab(client, name, self.model, self.backend, self.commands)
+        tab = Tab(client, Session(name), self.model, self.backend, self.commands)
         panels = build_tab(tab)
         self.loop.call_soon_threadsafe(self._add_tab, client.client_id, panels)
+        self._login_by_link(client, panels)
+
+    def _login_by_link(self, client: viser.ClientHandle, panels: TabPanels) -> None:
+        """Log the tab in if its handshake carried the binding of a one-time link no tab used yet."""
+        guard, token = self.guard, self.config.token
+        if guard is None or guard.links is None or token is None:
+            return
+        binding = guard.binding_of(handshake_request(self.server, client.client_id))
+        if binding is None:
+            return
+        if binding != "used" and guard.links.claim(binding):
+            panels.tab.background("Log in", lambda: panels.login.log_in(token, via="the one-time login link"))
+        elif binding == "used":
+            panels.tab.error(
+                "Log in: this login link was already used (it works once). Log in with the operator token."
+            )
 
     def _on_disconnect(self, client: viser.ClientHandle) -> None:
         self.loop.call_soon_threadsafe(self._drop_tab, client.client_id)
@@ -129,7 +163,7 @@ class OperatorUI:
         panels = self.tabs.pop(client_id, None)
         if panels is not None and self.model.lease_holder == panels.tab.name:
             # a closed tab must not keep the instrument locked for the lease's remaining time
-            self.commands.now("Release control", lambda: self.backend.release_control(panels.tab.name), log.warning)
+            self.commands.now("Release control", lambda: self.backend.release_control(panels.tab.session), log.warning)
 
     def on_message(self, msg: TelemetryHello | TelemetryFrame | StateMsg | EventMsg) -> None:
         """Telemetry sink: feed the model; events become notifications in every tab."""
@@ -149,8 +183,10 @@ class OperatorUI:
             note = notification_for(msg)
             if note is not None:
                 title, body, colour = note
-                self._notify_all(title, body, colour, None if msg.kind in ("fault", "limit_hit") else 6.0)
-            if msg.kind in ("sweep_started", "sweep_done", "design_loaded", "job_progress"):
+                self._notify_all(
+                    title, body, colour, None if msg.kind in ("fault", "limit_hit", "storage_fault") else 6.0
+                )
+            if msg.kind in ("sweep_started", "sweep_done", "design_loaded", "job_progress", "storage_fault"):
                 self._lists_due.set()
             if msg.kind == "sweep_done":  # the backend commits the sweep's last block just after
                 self.loop.call_later(1.5, self._lists_due.set)
@@ -173,6 +209,7 @@ class OperatorUI:
         panels.plots.refresh(view)
         if full:
             panels.status.refresh()
+            panels.login.refresh()
             panels.controls.refresh()
             panels.sweeps.refresh()
             panels.designs.refresh()
@@ -214,9 +251,9 @@ class OperatorUI:
             await asyncio.sleep(period)
             holder = self.model.lease_holder
             for panels in list(self.tabs.values()):
-                if panels.tab.name == holder:
+                if panels.tab.name == holder and panels.tab.session.logged_in:
                     try:
-                        info = await self.backend.take_control(holder)
+                        info = await self.backend.take_control(panels.tab.session)
                         period = max(1.0, info.duration_s / 3)
                     except BackendError as exc:
                         log.warning("lease renewal of %s: %s", holder, exc)
@@ -240,6 +277,17 @@ class OperatorUI:
                 if panels.designs.shown is None:
                     panels.tab.background("Show design", panels.designs.show_initial)
 
+    def login_link(self) -> str | None:
+        """A new one-time login link (``http://127.0.0.1:PORT/?login=NONCE``), or None without login links."""
+        if self.guard is None or self.guard.links is None:
+            return None
+        host = self.config.host
+        if host in ("0.0.0.0", "::", ""):
+            host = "127.0.0.1"
+        elif ":" in host and not host.startswith("["):
+            host = f"[{host}]"
+        return f"http://{host}:{self.config.port}/?login={self.guard.links.issue()}"
+
     async def run(self, stop: asyncio.Event) -> None:
         tasks = [
             asyncio.create_task(stream_telemetry(self.backend.telemetry_url, self.config.telemetry_rate_hz, self)),
@@ -257,14 +305,25 @@ class OperatorUI:
             await self.commands.aclose()
 
 
-def start_viser(config: UIConfig) -> viser.ViserServer:
-    """The viser server on exactly the asked port.
+def make_guard(config: UIConfig) -> Guard:
+    links = LoginLinks() if config.login_links and config.token is not None else None
+    return Guard(default_allowed_hosts(config.host, config.port, config.allowed_hosts), config.port, links)
+
+
+def start_viser(config: UIConfig, guard: Guard | None = None) -> viser.ViserServer:
+    """The viser server on exactly the asked port, behind ``guard`` (:mod:`afm_ui.http_guard`).
 
     viser silently takes the next free port when the asked one is busy
     (VISER-NOTES): a UI the operator cannot find is worse than a clear
-    error, so a different port is one.
+    error, so a different port is one. A viser that no longer takes the
+    guard's hooks is refused too: the UI never serves unguarded.
     """
-    server = viser.ViserServer(host=config.host, port=config.port, label="AFM operator", verbose=False)
+    guard = guard or make_guard(config)
+    with guarded_serve(guard):
+        server = viser.ViserServer(host=config.host, port=config.port, label="AFM operator", verbose=False)
+    if not guard.hooked:
+        server.stop()
+        raise UIError("this viser version did not take the UI's request checks (afm_ui.http_guard): not serving")
     got = server.get_port()
     if got != config.port:
         server.stop()
@@ -274,20 +333,28 @@ def start_viser(config: UIConfig) -> viser.ViserServer:
 
 
 async def serve_ui(
-    config: UIConfig, *, on_ready: Callable[[], None] | None = None, stop: asyncio.Event | None = None
+    config: UIConfig,
+    *,
+    on_ready: Callable[[str | None], None] | None = None,
+    stop: asyncio.Event | None = None,
 ) -> None:
-    """Run the UI until SIGINT/SIGTERM (or ``stop`` is set); ``on_ready`` is called once it serves."""
+    """Run the UI until SIGINT/SIGTERM (or ``stop`` is set).
+
+    ``on_ready`` is called once it serves, with a one-time login link when
+    ``config.login_links`` (and a token) asked for one, else None.
+    """
     loop = asyncio.get_running_loop()
     stop = stop or asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         with contextlib.suppress(NotImplementedError, RuntimeError):  # not in the main thread (tests)
             loop.add_signal_handler(sig, stop.set)
-    server = start_viser(config)
-    backend = BackendClient(config.backend_url, config.token)
+    guard = make_guard(config)
+    server = start_viser(config, guard)
+    backend = BackendClient(config.backend_url)
     try:
-        ui = OperatorUI(config, server, backend, loop)
+        ui = OperatorUI(config, server, backend, loop, guard)
         if on_ready is not None:
-            on_ready()
+            on_ready(ui.login_link())
         await ui.run(stop)
     finally:
         await backend.aclose()

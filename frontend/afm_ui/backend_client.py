@@ -2,7 +2,9 @@
 
 Both run on the UI's asyncio loop. Every request of a browser tab carries
 that tab's own ``X-AFM-Client`` name, so that the backend's control lease
-is held by one tab, not by the UI process as a whole. A refused or failed
+is held by one tab, not by the UI process as a whole; a control request
+carries that tab's own operator token (the tab logged in with it) and lease
+id, both kept in the tab's :class:`Session`. A refused or failed
 request raises :class:`BackendError` whose message an operator can read
 (:func:`afm_ui.display.describe_failure`).
 """
@@ -14,6 +16,7 @@ import json
 import logging
 import random
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Annotated, Any, Protocol
 from urllib.parse import urlsplit, urlunsplit
 
@@ -54,34 +57,59 @@ class BackendError(Exception):
         self.status = status
 
 
+LEASE_HEADER = "X-AFM-Lease"
+
+
+@dataclass
+class Session:
+    """One browser tab as the backend sees it: its name, its operator token once logged in, its lease id.
+
+    The token and the lease id stay in the UI process: nothing of them goes
+    into the page. ``token`` is None until the tab logs in (a viewer);
+    ``lease_id`` is the secret the backend bound the control lease to
+    (``X-AFM-Lease``), None while the tab holds no lease or the backend sends
+    none.
+    """
+
+    name: str
+    token: str | None = field(default=None, repr=False)
+    lease_id: str | None = field(default=None, repr=False)
+
+    @property
+    def logged_in(self) -> bool:
+        return self.token is not None
+
+    def log_out(self) -> None:
+        self.token = None
+        self.lease_id = None
+
+
+NOT_LOGGED_IN = "This tab is not logged in: log in with the operator token to operate (Retract needs no login)."
+
+
 class BackendClient:
-    """REST client of the control service.
+    """REST client of the control service, shared by every tab; credentials come with each call's :class:`Session`.
 
     Parameters
     ----------
     base_url : str
         ``http://host:port`` of ``afm serve``.
-    token : str or None
-        The operator token; None makes a watching-only UI (reads, and
-        retract, which needs no token).
     timeout_s : float
         Per request. Commands return at once (long work is a job or runs
         in the loop), so a request that takes longer means trouble.
     transport : httpx.AsyncBaseTransport, optional
         Tests pass ``httpx.MockTransport``.
+
+    A control request sends the tab's token and, once known, its lease id;
+    the lease id is taken from the ``X-AFM-Lease`` header of any control
+    response (or ``lease_id`` of ``POST /api/lease``) and forgotten when the
+    lease is released, refused (409 naming a holder) or the token refused
+    (401, which also logs the tab out). A backend that sends no lease id
+    gets none back.
     """
 
-    def __init__(
-        self,
-        base_url: str,
-        token: str | None,
-        *,
-        timeout_s: float = 10.0,
-        transport: httpx.AsyncBaseTransport | None = None,
-    ):
+    def __init__(self, base_url: str, *, timeout_s: float = 10.0, transport: httpx.AsyncBaseTransport | None = None):
         self.base_url = base_url.rstrip("/")
-        self.has_token = token is not None
-        self._auth = {"Authorization": f"Bearer {token}"} if token else {}
         self._http = httpx.AsyncClient(base_url=self.base_url, timeout=timeout_s, transport=transport)
 
     async def aclose(self) -> None:
@@ -93,12 +121,10 @@ class BackendClient:
         scheme = "wss" if parts.scheme == "https" else "ws"
         return urlunsplit((scheme, parts.netloc, parts.path + "/ws/telemetry", "", ""))
 
-    async def _request(
-        self, method: str, path: str, *, client: str | None = None, body: Any = None, auth: bool = True
-    ) -> httpx.Response:
-        headers = dict(self._auth) if auth else {}
-        if client is not None:
-            headers["X-AFM-Client"] = client
+    async def _request(self, method: str, path: str, *, body: Any = None) -> httpx.Response:
+        return await self._send(method, path, {}, body)
+
+    async def _send(self, method: str, path: str, headers: dict[str, str], body: Any) -> httpx.Response:
         try:
             r = await self._http.request(method, path, json=body, headers=headers)
         except httpx.TimeoutException:
@@ -106,11 +132,32 @@ class BackendClient:
         except httpx.TransportError as exc:
             raise BackendError(f"The backend at {self.base_url} cannot be reached ({exc}).") from None
         if r.status_code >= 400:
-            try:
-                payload: object = r.json()
-            except ValueError:
-                payload = r.text
-            raise BackendError(describe_failure(r.status_code, payload), r.status_code)
+            raise BackendError(describe_failure(r.status_code, _payload(r)), r.status_code)
+        return r
+
+    async def _control(
+        self, method: str, path: str, session: Session, *, body: Any = None, token: str | None = None
+    ) -> httpx.Response:
+        """A request that needs the operator token (``token``, else the session's) and the tab's lease."""
+        token = token if token is not None else session.token
+        if token is None:
+            raise BackendError(NOT_LOGGED_IN, 401)
+        headers = {"X-AFM-Client": session.name, "Authorization": f"Bearer {token}"}
+        if session.lease_id is not None:
+            headers[LEASE_HEADER] = session.lease_id
+        try:
+            r = await self._send(method, path, headers, body)
+        except BackendError as exc:
+            if exc.status == 401:
+                session.lease_id = None
+                if token == session.token:  # the backend no longer takes it: the tab is a viewer again
+                    session.token = None
+            elif exc.status == 409 and "control is held by" in str(exc):
+                session.lease_id = None  # the lease is someone else's, or ours without a valid id
+            raise
+        granted = r.headers.get(LEASE_HEADER)
+        if granted:
+            session.lease_id = granted
         return r
 
     # --- reading (open to anyone) ---
@@ -141,43 +188,72 @@ class BackendClient:
     async def job(self, job_id: str) -> JobResponse:
         return JobResponse.model_validate_json((await self._request("GET", f"/api/jobs/{job_id}")).content)
 
+    # --- logging in ---
+    async def verify_token(self, session: Session, token: str) -> None:
+        """Raise :class:`BackendError` (status 401) unless the backend accepts ``token``.
+
+        Asked with ``DELETE /api/lease`` in the tab's own name: the backend
+        checks the token first (401), and a tab that holds no lease releases
+        nothing (200, or 409 when another client holds control: the token was
+        accepted all the same). No side effect, unlike ``POST /api/lease``.
+        """
+        try:
+            await self._control("DELETE", "/api/lease", session, token=token)
+        except BackendError as exc:
+            if exc.status != 409:
+                raise
+
     # --- control (token and lease) ---
-    async def take_control(self, client: str) -> LeaseInfo:
-        r = await self._request("POST", "/api/lease", client=client)
-        return LeaseInfo.model_validate_json(r.content)
+    async def take_control(self, session: Session) -> LeaseInfo:
+        r = await self._control("POST", "/api/lease", session)
+        data = r.json()
+        lease_id = data.pop("lease_id", None) if isinstance(data, dict) else None
+        if lease_id:
+            session.lease_id = str(lease_id)
+        return LeaseInfo.model_validate(data)
 
-    async def release_control(self, client: str) -> LeaseInfo:
-        r = await self._request("DELETE", "/api/lease", client=client)
-        return LeaseInfo.model_validate_json(r.content)
+    async def release_control(self, session: Session) -> LeaseInfo:
+        try:
+            r = await self._control("DELETE", "/api/lease", session)
+        finally:
+            session.lease_id = None
+        return LeaseInfo.model_validate(r.json())
 
-    async def land(self, client: str, protocol: str = "protocol-iii") -> None:
-        await self._request("POST", "/api/loop/land", client=client, body={"protocol": protocol})
+    async def land(self, session: Session, protocol: str = "protocol-iii") -> None:
+        await self._control("POST", "/api/loop/land", session, body={"protocol": protocol})
 
-    async def retract(self, client: str, reason: str = "operator") -> None:
+    async def retract(self, session: Session, reason: str = "operator") -> None:
         # sent without the token on purpose: the backend accepts a retract from
         # anyone, and a wrong or expired token must never stand in its way
-        await self._request("POST", "/api/loop/retract", client=client, body={"reason": reason}, auth=False)
+        await self._send("POST", "/api/loop/retract", {"X-AFM-Client": session.name}, {"reason": reason})
 
-    async def set_selector(self, client: str, position: str) -> SwitchInfo | None:
-        r = await self._request("POST", "/api/loop/selector", client=client, body={"position": position})
+    async def set_selector(self, session: Session, position: str) -> SwitchInfo | None:
+        r = await self._control("POST", "/api/loop/selector", session, body={"position": position})
         data = r.json()
         return None if data is None else SwitchInfo.model_validate(data)
 
-    async def set_force_setpoint(self, client: str, delta_f_hz: float) -> float:
-        r = await self._request("POST", "/api/loop/force-setpoint", client=client, body={"delta_f_hz": delta_f_hz})
+    async def set_force_setpoint(self, session: Session, delta_f_hz: float) -> float:
+        r = await self._control("POST", "/api/loop/force-setpoint", session, body={"delta_f_hz": delta_f_hz})
         return float(r.json()["delta_f_hz"])
 
-    async def load_design(self, client: str, design_id: str) -> None:
-        await self._request("POST", "/api/loop/design", client=client, body={"design_id": design_id})
+    async def load_design(self, session: Session, design_id: str) -> None:
+        await self._control("POST", "/api/loop/design", session, body={"design_id": design_id})
 
-    async def start_sweep(self, client: str, request: SweepRequest) -> str:
-        r = await self._request("POST", "/api/sweeps", client=client, body=request.model_dump(mode="json"))
+    async def start_sweep(self, session: Session, request: SweepRequest) -> str:
+        r = await self._control("POST", "/api/sweeps", session, body=request.model_dump(mode="json"))
         return str(r.json()["sweep_id"])
 
-    async def submit_design(self, client: str, *, preset: str | None = None, spec: dict | None = None) -> str:
+    async def submit_design(self, session: Session, *, preset: str | None = None, spec: dict | None = None) -> str:
         body = {"preset": preset} if preset is not None else {"spec": spec}
-        r = await self._request("POST", "/api/designs", client=client, body=body)
+        r = await self._control("POST", "/api/designs", session, body=body)
         return str(r.json()["job_id"])
+
+
+def _payload(r: httpx.Response) -> object:
+    try:
+        return r.json()
+    except ValueError:
+        return r.text
 
 
 _SWEEPS = TypeAdapter(list[SweepSummary])
@@ -256,6 +332,11 @@ async def stream_telemetry(
         except asyncio.CancelledError:
             raise
         except (OSError, websockets.WebSocketException, TimeoutError) as exc:
+            task = asyncio.current_task()
+            if task is not None and task.cancelling():
+                # cancelled while a timeout expired (the connect's open_timeout, wait_for): Python 3.11 then
+                # raises TimeoutError instead; swallowing it kept a stopped UI reconnecting forever (seen)
+                raise asyncio.CancelledError from exc
             reason = _link_failure(exc)
         delay = backoff.next_delay()
         sink.on_disconnected(reason, backoff.attempts, delay)

@@ -1,10 +1,22 @@
 """``afm-ui`` (also ``python -m afm_ui`` and the backend's ``afm ui``): serve the operator UI.
 
-The UI acts as operator with the backend's token: ``--token-file``, else
-``AFM_OPERATOR_TOKEN``, else the backend's token file
+Whoever opens the page is a viewer: live status and plots, the sweeps and
+their CSV, the designs, and Retract (it needs no login). To operate (take
+control, land, selector, setpoint, sweeps, design jobs) a tab logs in: type
+the operator token (``AFM_OPERATOR_TOKEN``, or the backend's file
+``DATA_DIR/operator-token``) into "Operator token" and press "Log in"; the
+token is kept for that tab only, in the UI process. "Log out" ends it.
+
+``--login-link`` prints a one-time link (``http://127.0.0.1:PORT/?login=...``)
+that logs in the first tab opening it, then is spent; for it the UI reads
+the token: ``--token-file``, else ``AFM_OPERATOR_TOKEN``, else
 ``DATA_DIR/operator-token`` (DATA_DIR as the backend finds it:
 ``$AFM_DATA_DIR``, else ``$XDG_DATA_HOME/afm``, else ``~/.local/share/afm``).
-Without a token the UI still shows everything and Retract still works.
+``afm dashboard`` passes it. Without ``--login-link`` the UI holds no token.
+
+The page answers only to its own names (``Host``: loopback names, ``--host``,
+and each ``--allowed-host``; 421 otherwise), its WebSocket only to pages of
+those names (``Origin``; 403 otherwise), and no other site may frame it.
 
 Exit status: 0 stopped normally (Ctrl-C, SIGTERM); 2 bad input (the
 message names the problem).
@@ -106,7 +118,22 @@ def build_parser(prog: str = "afm-ui") -> argparse.ArgumentParser:
     )
     p.add_argument("--host", default="127.0.0.1", help="address the UI listens on (default 127.0.0.1: this machine)")
     p.add_argument("--port", type=_port, default=8080, help="port of the UI (default 8080)")
-    p.add_argument("--token-file", type=Path, metavar="FILE", help="file holding the operator token")
+    p.add_argument(
+        "--token-file", type=Path, metavar="FILE", help="file holding the operator token (read for --login-link only)"
+    )
+    p.add_argument(
+        "--login-link",
+        action="store_true",
+        help="print a one-time link that logs in the first tab opening it (reads the operator token)",
+    )
+    p.add_argument(
+        "--allowed-host",
+        action="append",
+        default=[],
+        metavar="NAME[:PORT]",
+        help="another name browsers use for this UI (a DNS name, a proxy); repeatable. "
+        "Loopback names and --host are always allowed",
+    )
     p.add_argument(
         "--rate", type=_positive, default=1000.0, metavar="HZ", help="telemetry samples per second (default 1000)"
     )
@@ -119,22 +146,30 @@ def main(argv: list[str] | None = None, prog: str = "afm-ui") -> int:
     args = build_parser(prog).parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
-        token, source = resolve_token(os.environ, args.token_file)
+        token = None
+        if args.login_link:
+            token, source = resolve_token(os.environ, args.token_file)
+            if token is None:
+                raise UIError(f"--login-link needs the operator token; found {source.split(' (')[0]}")
         config = UIConfig(
             backend_url=args.backend,
             host=args.host,
             port=args.port,
             token=token,
+            login_links=args.login_link,
+            allowed_hosts=tuple(args.allowed_host),
             telemetry_rate_hz=args.rate,
             window_s=args.window,
         )
 
-        def announce() -> None:
+        def announce(link: str | None) -> None:
             shown = f"[{args.host}]" if ":" in args.host else args.host
             print(f"{prog}: http://{shown}:{args.port} (backend {args.backend})", flush=True)
-            print(f"operator token: {source}", flush=True)
+            print("viewers watch; to operate, a tab logs in with the operator token", flush=True)
+            if link is not None:
+                print(f"one-time login link (operator token from {source}): {link}", flush=True)
             if args.host in ("0.0.0.0", "::"):
-                print("WARNING: the UI listens on every network interface and acts with the operator token")
+                print("note: the UI listens on every network interface; only logged-in tabs operate")
 
         asyncio.run(serve_ui(config, on_ready=announce))
     except UIError as exc:

@@ -445,7 +445,7 @@ def availability(state: LoopState | None, me: str, *, has_token: bool, connected
     if not connected or state is None:
         return Availability(reason="The backend is not reachable: only Retract is available.")
     if not has_token:
-        return Availability(reason="This UI has no operator token: watching only (Retract still works).")
+        return Availability(reason="This tab is not logged in: watching only (Retract still works).")
     holder = state.lease_holder
     if holder is not None and holder != me:
         return Availability(reason=f"Watching: control is held by {holder}.")
@@ -480,6 +480,7 @@ NOTIFIED_EVENTS: dict[str, tuple[str, str]] = {
     "design_loaded": ("Design loaded", "green"),
     "target_offline": ("Instrument offline", "red"),
     "target_online": ("Instrument back online", "green"),
+    "storage_fault": ("Storage fault: not recorded", "red"),
 }
 
 

@@ -2,7 +2,10 @@
 
 Each tab is its own backend client as far as the control lease goes (its
 ``X-AFM-Client`` name), so two tabs of the same UI are two operators: one
-holds control, the other watches. Panels receive the :class:`Tab` they
+holds control, the other watches. A tab starts as a viewer: it operates
+only once it logged in with the operator token, which its
+:class:`~afm_ui.backend_client.Session` keeps (in the UI process, never in
+the page). Panels receive the :class:`Tab` they
 belong to explicitly; nothing in the UI is global.
 """
 
@@ -14,7 +17,7 @@ from dataclasses import dataclass
 
 import viser
 
-from .backend_client import BackendClient
+from .backend_client import BackendClient, Session
 from .commands import Commands
 from .state import Availability, LoopModel, availability
 
@@ -37,10 +40,14 @@ class Tab:
     """What a panel of one tab needs: the tab's client and name, the shared model, backend and commands."""
 
     client: viser.ClientHandle
-    name: str
+    session: Session
     model: LoopModel
     backend: BackendClient
     commands: Commands
+
+    @property
+    def name(self) -> str:
+        return self.session.name
 
     @property
     def gui(self) -> viser.GuiApi:
@@ -48,7 +55,7 @@ class Tab:
 
     def availability(self) -> Availability:
         return availability(
-            self.model.state, self.name, has_token=self.backend.has_token, connected=self.model.connection.connected
+            self.model.state, self.name, has_token=self.session.logged_in, connected=self.model.connection.connected
         )
 
     def notify(self, title: str, body: str, color: str | None = None, auto_close_s: float | None = 6.0) -> None:

@@ -32,6 +32,8 @@ from pathlib import Path
 import httpx
 import pytest
 
+from tests.service.conftest import keep_lease_id
+
 ROOT = Path(__file__).resolve().parents[2]
 BIN = Path(sys.executable).parent
 ARTIFACTS = ROOT / "artifacts"
@@ -165,7 +167,9 @@ class Stack:
 
     def api(self, name: str = "e2e-harness") -> httpx.Client:
         headers = {"X-AFM-Client": name, "Authorization": f"Bearer {self.token}"}
-        return httpx.Client(base_url=self.backend_url, headers=headers, timeout=30)
+        client = httpx.Client(base_url=self.backend_url, headers=headers, timeout=30)
+        client.event_hooks["response"].append(lambda r: keep_lease_id(client, r))
+        return client
 
     def loop(self) -> dict:
         return httpx.get(f"{self.backend_url}/api/loop", timeout=10).json()
@@ -213,6 +217,12 @@ class Stack:
             holder = c.get("/api/lease").json().get("holder")
             if holder:
                 c.delete("/api/lease", headers={"X-AFM-Client": holder})
+                # a tab's lease is bound to that tab's lease id: the UI releases it when the tab closes
+                # (the browser closed before this runs), or it lapses 30 s after its last renewal
+                deadline = time.monotonic() + 45
+                while holder := c.get("/api/lease").json().get("holder"):
+                    assert time.monotonic() < deadline, f"control still held by {holder} between tests"
+                    time.sleep(0.2)
 
 
 @pytest.fixture(scope="session")

@@ -1,5 +1,8 @@
 """The operator UI as a test sees it: one browser tab, found by roles, labels and data-testid hooks.
 
+A tab opens as a viewer; :meth:`OperatorPage.open` with ``token`` logs it in
+(typed into "Operator token", as an operator does) before the test acts.
+
 viser's browser client sends widget changes through one ~50 ms "latest
 wins" sender (VISER-NOTES), so every helper waits for the effect of an
 action (or lets a typed value reach the server) before the next one.
@@ -31,12 +34,17 @@ class OperatorPage:
         self.page = page
 
     @classmethod
-    def open(cls, context: BrowserContext, url: str, *, new_tab: bool = False) -> OperatorPage:
+    def open(
+        cls, context: BrowserContext, url: str, *, new_tab: bool = False, token: str | None = None
+    ) -> OperatorPage:
+        """A tab on ``url``, linked to the backend; logged in with ``token`` if given (else a viewer)."""
         page = context.new_page() if new_tab or not context.pages else context.pages[0]
         page.goto(url)
         ui = cls(page)
         expect(ui.button("Retract")).to_be_visible(timeout=60_000)
         ui.expect_linked()
+        if token is not None:
+            ui.log_in(token)
         return ui
 
     def expect_linked(self, timeout_ms: float = 30_000) -> None:
@@ -50,6 +58,11 @@ class OperatorPage:
 
     def field(self, label: str) -> Locator:
         return self.page.get_by_label(label, exact=True)
+
+    def text_field(self, label: str) -> Locator:
+        """A one-line text input: viser ties its label to no element (``htmlFor`` without an ``id``),
+        so the input is the one in the label's row."""
+        return self.page.locator(f"xpath=//label[normalize-space()='{label}']/ancestor::div[.//input][1]//input")
 
     def hook(self, testid: str) -> Locator:
         return self.page.locator(f"[data-testid={testid}]")
@@ -94,6 +107,19 @@ class OperatorPage:
         expect(box).to_be_enabled()
         box.click()
         self.page.get_by_role("option", name=option, exact=True).click()
+
+    def expect_logged_in(self, logged_in: bool = True, timeout_ms: float = 30_000) -> None:
+        expect(self.hook("login")).to_have_attribute("data-in", "1" if logged_in else "0", timeout=timeout_ms)
+
+    def log_in(self, token: str) -> None:
+        """Type the operator token, press "Log in", wait until the tab says it is logged in."""
+        self.expect_logged_in(False)
+        box = self.text_field("Operator token")
+        box.fill(token)
+        self.page.wait_for_timeout(SETTLE_MS)  # the typed value reaches the UI before the click
+        self.click("Log in")
+        self.expect_logged_in()
+        expect(box).to_be_hidden()
 
     def take_control(self) -> None:
         self.click("Take control")

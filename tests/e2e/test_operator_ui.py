@@ -25,7 +25,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("e2e")]
 
 
 def test_the_page_shows_the_operator_controls(safe_stack: Stack, browser):
-    ui = OperatorPage.open(browser, safe_stack.ui_url)
+    ui = OperatorPage.open(browser, safe_stack.ui_url)  # a viewer: it sees every control
     expect(ui.button("Retract")).to_be_enabled()  # always, even before taking control
     for name in ("Take control", "Release control", "Land tip", "Apply setpoint"):
         expect(ui.button(name)).to_be_visible()
@@ -51,7 +51,7 @@ def land(ui: OperatorPage) -> None:
 
 
 def test_land_tip_reaches_the_contact_region(safe_stack: Stack, browser):
-    ui = OperatorPage.open(browser, safe_stack.ui_url)
+    ui = OperatorPage.open(browser, safe_stack.ui_url, token=safe_stack.token)
     ui.take_control()
     expect(ui.button("Land tip")).to_be_enabled()
     ui.click("Land tip")
@@ -72,7 +72,7 @@ def test_land_tip_reaches_the_contact_region(safe_stack: Stack, browser):
 
 
 def test_selector_moves_to_force_control_and_back(safe_stack: Stack, browser):
-    ui = OperatorPage.open(browser, safe_stack.ui_url)
+    ui = OperatorPage.open(browser, safe_stack.ui_url, token=safe_stack.token)
     land(ui)
     ui.choose("Selector", "Force control")
     ui.expect_mode("force_control")
@@ -98,7 +98,7 @@ def test_selector_moves_to_force_control_and_back(safe_stack: Stack, browser):
 
 
 def test_a_sweep_runs_and_its_csv_downloads(safe_stack: Stack, browser, tmp_path):
-    ui = OperatorPage.open(browser, safe_stack.ui_url)
+    ui = OperatorPage.open(browser, safe_stack.ui_url, token=safe_stack.token)
     land(ui)
     ui.show("Sweeps")
     ui.type_number("omega (rad/s)", 5)
@@ -130,9 +130,9 @@ def test_a_sweep_runs_and_its_csv_downloads(safe_stack: Stack, browser, tmp_path
 
 
 def test_a_viewer_tab_cannot_act_while_another_holds_control(safe_stack: Stack, browser):
-    operator = OperatorPage.open(browser, safe_stack.ui_url)
+    operator = OperatorPage.open(browser, safe_stack.ui_url, token=safe_stack.token)
     operator.take_control()
-    viewer = OperatorPage.open(browser, safe_stack.ui_url, new_tab=True)
+    viewer = OperatorPage.open(browser, safe_stack.ui_url, new_tab=True)  # not logged in: a viewer
     assert viewer.tab_name != operator.tab_name
     expect(viewer.hook("lease")).to_have_attribute("data-holder", operator.tab_name)
     expect(viewer.hook("lease")).to_contain_text(f"control is held by {operator.tab_name}")
@@ -147,13 +147,15 @@ def test_a_viewer_tab_cannot_act_while_another_holds_control(safe_stack: Stack, 
 
     operator.click("Release control")
     expect(viewer.hook("lease")).to_have_attribute("data-holder", "")
+    expect(viewer.button("Take control")).to_be_disabled()  # free, but this tab has not logged in
+    viewer.log_in(safe_stack.token)
     viewer.take_control()
     expect(operator.hook("lease")).to_contain_text(f"control is held by {viewer.tab_name}")
     expect(operator.button("Land tip")).to_be_disabled()
 
 
 def test_backend_loss_is_shown_at_once_and_the_ui_reconnects(safe_stack: Stack, browser):
-    ui = OperatorPage.open(browser, safe_stack.ui_url)
+    ui = OperatorPage.open(browser, safe_stack.ui_url, token=safe_stack.token)
     safe_stack.backend.proc.kill()  # a crash, not a clean shutdown
     t0 = time.monotonic()
     expect(ui.hook("link")).to_have_attribute("data-up", "0", timeout=5_000)
@@ -168,7 +170,7 @@ def test_backend_loss_is_shown_at_once_and_the_ui_reconnects(safe_stack: Stack, 
 
 
 def test_designs_synthesise_show_and_load(safe_stack: Stack, browser):
-    ui = OperatorPage.open(browser, safe_stack.ui_url)
+    ui = OperatorPage.open(browser, safe_stack.ui_url, token=safe_stack.token)
     ui.take_control()
     ui.show("Designs")
     summary = ui.hook("design-summary")
@@ -210,12 +212,18 @@ def test_designs_synthesise_show_and_load(safe_stack: Stack, browser):
     # the paper preset goes to the backend as a job too (cancelled here: the search takes a while)
     ui.click("Synthesise paper preset")
     expect(job).to_have_attribute("data-state", "running", timeout=30_000)
+    # the harness cancels it: the tab's lease is bound to the tab's lease id, so the tab lets go first
+    ui.click("Release control")
+    expect(ui.hook("lease")).to_have_attribute("data-holder", "")
     with safe_stack.api() as api:
         running = [j for j in api.get("/api/jobs").json() if j["state"] in ("queued", "running")]
         assert len(running) == 1
-        api.delete(f"/api/jobs/{running[0]['job_id']}", headers={"X-AFM-Client": ui.tab_name})
+        r = api.delete(f"/api/jobs/{running[0]['job_id']}")
+        assert r.status_code == 200, r.text
+        assert api.delete("/api/lease").status_code == 200
     expect(job).to_have_attribute("data-state", "cancelled")
     ui.expect_notification("Not done")
+    ui.take_control()
 
     # the bundled design (it meets its specs) loads at once
     ui.choose("Design", next(o for o in _options(ui, "Design") if "(paper-default)" in o))

@@ -51,17 +51,20 @@ def _alive(pid: int) -> bool:
         return False
 
 
-def test_the_ui_killed_and_restarted_while_the_tip_is_regulated(safe_stack: Stack, browser):
+def test_the_ui_killed_and_restarted_while_the_tip_is_regulated(safe_stack: Stack, browser, request):
     stack = safe_stack
     ui = OperatorPage.open(browser, stack.ui_url)
 
-    with stack.api("e2e-operator") as api:  # landing through the API: faster than through the page
-        assert api.post("/api/lease").status_code == 200
-        r = api.post("/api/loop/land")
-        assert r.status_code == 202, r.text
-        stack.wait_mode("in_contact_region", timeout_s=180)
-        r = api.post("/api/loop/selector", json={"position": "force"})
-        assert r.status_code == 200, r.text
+    # landing through the API: faster than through the page. One client for the whole test: it keeps the
+    # lease id the backend granted (X-AFM-Lease), without which the lease cannot be renewed or released
+    api = stack.api("e2e-operator")
+    request.addfinalizer(api.close)
+    assert api.post("/api/lease").status_code == 200
+    r = api.post("/api/loop/land")
+    assert r.status_code == 202, r.text
+    stack.wait_mode("in_contact_region", timeout_s=180)
+    r = api.post("/api/loop/selector", json={"position": "force"})
+    assert r.status_code == 200, r.text
     ui.expect_mode("force_control")
     # mark the element the page shows now: after the reconnect the UI process builds the panel anew
     ui.hook("loop-mode").evaluate("el => el.setAttribute('data-before-kill', '1')")
@@ -95,10 +98,10 @@ def test_the_ui_killed_and_restarted_while_the_tip_is_regulated(safe_stack: Stac
 
     # it follows the backend live (the lease lapses 30 s after the last command: renewed here), and its
     # controls work: take control from the page and move the selector back to controller 2
-    with stack.api("e2e-operator") as api:
-        assert api.post("/api/lease").status_code == 200
-        expect(ui.hook("lease")).to_have_attribute("data-holder", "e2e-operator")
-        assert api.delete("/api/lease").status_code == 200
+    assert api.post("/api/lease").status_code == 200
+    expect(ui.hook("lease")).to_have_attribute("data-holder", "e2e-operator")
+    assert api.delete("/api/lease").status_code == 200
+    ui.log_in(stack.token)  # a new UI process: the tab is a viewer again until it logs in
     ui.take_control()
     ui.choose("Selector", "Controller 2")
     ui.expect_mode("in_contact_region")

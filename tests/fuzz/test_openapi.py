@@ -10,7 +10,12 @@ tip on the simulated target; that is fine. What must hold for every request:
 * the status code, content type and body are the ones the schema documents
   (a 422 is the located ``ValidationErrorResponse``, other errors the
   one-sentence ``ErrorResponse``);
-* bad input (negative mode) is refused with a 4xx (``negative_data_rejection``).
+* bad input (negative mode) is refused with a 4xx (``negative_data_rejection``);
+* a method the path does not have is a 405 (``unsupported_method``) whose
+  ``Allow`` lists every method the schema gives the path
+  (:func:`allow_lists_every_method`);
+* schema-valid setpoints and preset names are accepted: the schema carries
+  the ranges and names the service checks (issue 10, item 7).
 
 Afterwards the live loop still runs: its time goes on advancing.
 
@@ -36,6 +41,7 @@ from schemathesis.specs.openapi.checks import (
     negative_data_rejection,
     response_schema_conformance,
     status_code_conformance,
+    unsupported_method,
 )
 
 from tests.service.conftest import serve_cli
@@ -44,12 +50,28 @@ pytestmark = [pytest.mark.xdist_group("fuzz-openapi"), pytest.mark.slow]
 
 #: the one client name of every generated request: it takes the control lease and keeps renewing it
 CLIENT = "fuzz"
+
+
+@schemathesis.check
+def allow_lists_every_method(ctx, response, case) -> bool | None:
+    """A 405's ``Allow`` holds exactly the methods the schema documents for the path (not just one route's)."""
+    if response.status_code != 405:
+        return None
+    documented = {m.upper() for m in case.operation.schema.raw_schema["paths"][case.operation.path]}
+    allowed = {m.strip() for m in response.headers.get("allow", [""])[0].split(",") if m.strip()}
+    if allowed != documented:
+        raise AssertionError(f"405 on {case.operation.path}: Allow {sorted(allowed)}, documented {sorted(documented)}")
+    return None
+
+
 CHECKS = [
     not_a_server_error,
     status_code_conformance,
     content_type_conformance,
     response_schema_conformance,
     negative_data_rejection,
+    unsupported_method,
+    allow_lists_every_method,
 ]
 #: examples per operation and mode of the fuzzing phase, and at most this many coverage-phase cases per
 #: operation (POST /api/designs alone has ~1200): the whole file stays well under a minute on 2 cores
@@ -83,14 +105,17 @@ OPERATIONS = {
     "GET /api/sweeps/{sweep_id}": True,
     "GET /api/events": True,
 }
+#: operations no input is invalid for: the retract executes for any request (tests/security)
+ANY_INPUT = {"POST /api/loop/retract"}
 CASES = [(label, GenerationMode.POSITIVE) for label in OPERATIONS] + [
-    (label, GenerationMode.NEGATIVE) for label, has_input in OPERATIONS.items() if has_input
+    (label, GenerationMode.NEGATIVE) for label, has_input in OPERATIONS.items() if has_input and label not in ANY_INPUT
 ]
 
 
 @pytest.fixture(scope="module")
 def service(tmp_path_factory):
     with serve_cli(tmp_path_factory.mktemp("fuzz-openapi")) as svc:
+        svc.lease_ids = LEASE_IDS  # svc.client(CLIENT) renews the lease the generated requests hold, and back
         yield svc
         # design jobs from generated valid specs are not waited for: cancel what is left
         with svc.client(CLIENT) as c:
@@ -147,8 +172,17 @@ def test_boundary_values_answer_as_documented_and_never_5xx(api_schema):
             _call(case)
 
 
+#: the lease id CLIENT was last granted (``X-AFM-Lease``): the fuzzing and the operator clients share it
+LEASE_IDS: dict[str, str] = {}
+
+
 def _call(case) -> None:
-    response = case.call_and_validate(checks=CHECKS)
+    generated = {k.lower() for k in case.headers or {}}
+    # the lease id granted last, unless the case brings its own (a generated one, possibly invalid on purpose)
+    headers = {"X-AFM-Lease": LEASE_IDS[CLIENT]} if CLIENT in LEASE_IDS and "x-afm-lease" not in generated else None
+    response = case.call_and_validate(checks=CHECKS, headers=headers)
+    if granted := response.headers.get("x-afm-lease"):
+        LEASE_IDS[CLIENT] = granted[0]
     SEEN[case.operation.label].add(response.status_code)
 
 
@@ -159,7 +193,7 @@ def _call(case) -> None:
         ("GET", "/api/events?before_id=271778872491704483840", None, "query.before_id"),  # beyond SQLite's int64
         ("POST", "/api/loop/selector", b'{"position": "\xc3\x28"}', "body.14"),  # not UTF-8
         ("POST", "/api/sweeps", b"\xff\xfe\x00\xd8", "body.0"),  # a UTF-16 BOM, then a lone surrogate
-        ("POST", "/api/loop/retract", b"[" * 5000 + b"]" * 5000, "body.0"),  # nested too deeply to parse
+        ("POST", "/api/loop/land", b"[" * 5000 + b"]" * 5000, "body.0"),  # nested too deeply to parse
     ],
     ids=["huge-before-id", "not-utf8", "bad-utf16", "deep-nesting"],
 )
@@ -168,6 +202,52 @@ def test_what_the_fuzzing_found_is_a_422_naming_the_place(service, method, path,
         r = c.request(method, path, content=body, headers={"Content-Type": "application/json"})
     assert r.status_code == 422, r.text
     assert r.json()["message"].startswith(f"{where}: "), r.json()
+
+
+def test_schema_valid_setpoints_are_accepted(service, api_schema):
+    """Before: a schema-valid ``{"delta_f_hz": 0.0}`` was a 422 (the safe range was checked in code only).
+
+    The bodies are schemathesis' positive cases; they are sent by the operator client (which keeps its lease).
+    """
+    operation = api_schema.find_operation_by_label("POST /api/loop/force-setpoint")
+    with service.client(CLIENT) as c:
+
+        @given(case=operation.as_strategy(GenerationMode.POSITIVE))
+        @settings(max_examples=EXAMPLES, deadline=None, database=None, suppress_health_check=list(HealthCheck))
+        def run(case):
+            response = c.post("/api/loop/force-setpoint", json=case.body)
+            assert response.status_code == 200, (case.body, response.text)
+            assert response.json() == {"delta_f_hz": case.body["delta_f_hz"]}
+
+        run()
+
+
+def test_every_preset_name_of_the_schema_is_accepted(service, api_schema):
+    """Before: any string was a schema-valid preset, and ``{"preset": "0"}`` a 422."""
+    schema = api_schema.raw_schema["components"]["schemas"]["DesignRequest"]["properties"]["preset"]
+    names = [a["const"] for a in schema["anyOf"] if "const" in a]
+    assert names
+    with service.client(CLIENT) as c:
+        for job in c.get("/api/jobs", params={"limit": 1000}).json():  # the fuzzing's jobs fill the queue cap
+            if job["state"] in ("queued", "running"):
+                c.delete(f"/api/jobs/{job['job_id']}")
+        for name in names:
+            r = c.post("/api/designs", json={"preset": name})
+            assert r.status_code == 202, r.text
+            assert c.delete(f"/api/jobs/{r.json()['job_id']}").status_code == 200
+
+
+def test_a_405_lists_every_method_of_its_path(service, api_schema):
+    """Before: ``/api/lease``, ``/api/sweeps`` and ``/api/jobs/{job_id}`` listed one route's methods only."""
+    paths = api_schema.raw_schema["paths"]
+    with service.client(CLIENT) as c:
+        for path, ops in paths.items():
+            documented = {m.upper() for m in ops}
+            url = path.replace("{sweep_id}", "x").replace("{job_id}", "x").replace("{design_id}", "x")
+            for method in sorted({"GET", "POST", "PUT", "PATCH", "DELETE"} - documented):
+                r = c.request(method, url)
+                assert r.status_code == 405, (method, path, r.text)
+                assert set(r.headers["allow"].split(", ")) == documented, (method, path, r.headers["allow"])
 
 
 def test_the_loop_runs_on_after_the_fuzzing(service):

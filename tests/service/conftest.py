@@ -17,7 +17,7 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import httpx
@@ -39,20 +39,46 @@ class Service:
     data_dir: Path
     app: FastAPI | None = None  # in-thread services only
     process: subprocess.Popen | None = None  # ``afm serve`` services only
+    lease_ids: dict[str, str] = field(default_factory=dict)  # the lease id each client name was granted
 
     def client(self, name: str = "tests", token: str | None = None) -> httpx.Client:
-        """An HTTP client of this service, authorised as operator ``name`` (``token=""``: no token)."""
+        """An HTTP client of this service, authorised as operator ``name`` (``token=""``: no token).
+
+        Like a well-behaved operator client it keeps the lease id that control
+        responses carry (``X-AFM-Lease``) and sends it with its next requests;
+        clients of the same name share it (one operator, several connections).
+        """
         token = self.token if token is None else token
         headers = {"X-AFM-Client": name}
         if token:
             headers["Authorization"] = f"Bearer {token}"
-        return httpx.Client(base_url=self.url, headers=headers, timeout=30)
+        if name in self.lease_ids:
+            headers["X-AFM-Lease"] = self.lease_ids[name]
+        client = httpx.Client(base_url=self.url, headers=headers, timeout=30)
+        client.event_hooks["response"].append(lambda r: keep_lease_id(client, r, self.lease_ids, name))
+        return client
+
+
+def keep_lease_id(
+    client: httpx.Client | httpx.AsyncClient,
+    response: httpx.Response,
+    known: dict[str, str] | None = None,
+    name: str = "",
+) -> None:
+    """Send the lease id a control response granted with ``client``'s next requests (and remember it in ``known``)."""
+    if lease_id := response.headers.get("X-AFM-Lease"):
+        client.headers["X-AFM-Lease"] = lease_id
+        if known is not None:
+            known[name] = lease_id
 
 
 @contextlib.contextmanager
-def serve_in_thread(data_dir: Path, **settings) -> Iterator[Service]:
-    """``create_app`` run by uvicorn on a thread of the test process (fast to start and restart)."""
-    app = create_app(Settings(data_dir=data_dir, port=0, **settings))
+def serve_in_thread(data_dir: Path, *, live_loop: bool = False, **settings) -> Iterator[Service]:
+    """``create_app`` run by uvicorn on a thread of the test process (fast to start and restart).
+
+    ``live_loop``: with the simulated loop (started by the app's lifespan), as ``afm serve`` runs it.
+    """
+    app = create_app(Settings(data_dir=data_dir, port=0, **settings), live_loop=live_loop)
     sock = socket.socket()
     sock.bind(("127.0.0.1", 0))
     server = uvicorn.Server(uvicorn.Config(app, ws_per_message_deflate=False, log_level="warning"))
@@ -123,6 +149,17 @@ def _wait_healthy(url: str, deadline: float, proc: subprocess.Popen) -> None:
                 return
         assert time.monotonic() < deadline, "afm serve did not answer"
         time.sleep(0.05)
+
+
+def wait_loop(client: httpx.Client, until, timeout_s: float = 60.0) -> dict:
+    """Poll ``GET /api/loop`` until ``until(state)``; returns that state."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        st = client.get("/api/loop").json()
+        if until(st):
+            return st
+        assert time.monotonic() < deadline, f"loop still {st['mode']} / {st['phase']}"
+        time.sleep(0.1)
 
 
 def wait_job(client: httpx.Client, job_id: str, timeout_s: float = 120, until=TERMINAL.__contains__) -> list[dict]:

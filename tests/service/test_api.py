@@ -159,14 +159,14 @@ INVALID_BODIES = {
         "body.spec.c1.blocks.0.poles.1",
         "finite",
     ),
-    "preset not a string": ({"preset": 5}, "body.preset", "valid string"),
+    "preset not a string": ({"preset": 5}, "body.preset", "Input should be 'paper'"),
     "order not an integer": (_with(small_spec(), ("c1", "max_order"), "five"), "body.spec.c1.max_order", "integer"),
     "pole not a number": (
         _with(small_spec(), ("c1", "blocks", 0, "poles"), "fast"),
         "body.spec.c1.blocks.0.poles",
         "list",
     ),
-    "unknown preset": ({"preset": "nope"}, "body.preset", "unknown preset 'nope'; available: paper"),
+    "unknown preset": ({"preset": "nope"}, "body.preset", "Input should be 'paper'"),
     "pole at 0": (
         _with(small_spec(), ("c1", "blocks", 0, "poles"), [-20.0, 0.0, -220.0, -5000.0]),
         "body.spec.c1.blocks.0.poles",
@@ -185,10 +185,20 @@ INVALID_BODIES = {
         "body.spec.c1.nominal",
         "actuator 9 does not exist",
     ),
-    "missing model file": (
+    "a server-side model file": (
         _with(small_spec(), ("actuator_file",), "/nonexistent/act.json"),
         "body.spec.actuator_file",
-        "does not exist",
+        "send the actuator model inline as actuator_model",
+    ),
+    "an inline model that is no model": (
+        _with(small_spec(), ("actuator_model",), {"format": "afm-actuator/1"}),
+        "body.spec.actuator_model",
+        "name: Field required",
+    ),
+    "an unknown model name": (
+        _with(small_spec(), ("actuator_name",), "etc-passwd"),
+        "body.spec.actuator_name",
+        "Input should be 'slc1720'",
     ),
     "not an object": ([1, 2], "body", "valid dictionary"),
     "not json": ("{preset: paper", "body.1", "JSON decode error: Expecting property name enclosed in double quotes"),

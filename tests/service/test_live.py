@@ -18,19 +18,9 @@ import websockets
 from afm.protocols.sweep import read_sweep_csv
 from afm_shared.schemas import SweepRequest
 from tests.aio import run_in_own_loop
-from tests.service.conftest import serve_cli
+from tests.service.conftest import serve_cli, wait_loop
 
 pytestmark = [pytest.mark.xdist_group("live"), pytest.mark.slow]
-
-
-def wait_loop(client: httpx.Client, until, timeout_s: float = 60.0) -> dict:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        st = client.get("/api/loop").json()
-        if until(st):
-            return st
-        assert time.monotonic() < deadline, f"loop still {st['mode']} / {st['phase']}"
-        time.sleep(0.1)
 
 
 async def collect(url: str, seconds: float, rate_hz: float = 1000.0, action=None) -> list[dict]:

@@ -111,24 +111,38 @@ class FakeClock:
 def test_lease_is_exclusive_renewed_by_use_and_lapses():
     clock = FakeClock()
     lease = Lease(30, clock=clock)
-    info, new = lease.acquire("alice")
+    info, new, alice_id = lease.acquire("alice")
     assert new and info.holder == "alice" and info.expires_in_s == pytest.approx(30)
     clock.t += 20
     with pytest.raises(LeaseConflict, match=r"control is held by 'alice' until \d{4}-\d\d-\d\dT.*Z \(10 s left\)"):
         lease.acquire("bob")
-    _, new = lease.acquire("alice")  # a control request renews it
-    assert not new
+    _, new, renewed_id = lease.acquire("alice", alice_id)  # a control request renews it
+    assert not new and renewed_id == alice_id
     clock.t += 25  # 45 s after the first grant, 25 s after the renewal
     assert lease.info().holder == "alice"
     with pytest.raises(LeaseConflict):
         lease.release("bob")
     clock.t += 6  # lapsed
     assert not lease.info().held
-    info, new = lease.acquire("bob")
-    assert new and info.holder == "bob"
-    info, released = lease.release("bob")
+    info, new, bob_id = lease.acquire("bob")
+    assert new and info.holder == "bob" and bob_id != alice_id
+    info, released = lease.release("bob", bob_id)
     assert released and not info.held
     assert lease.release("bob") == (info, False)  # releasing a free lease is fine
+
+
+def test_the_lease_is_bound_to_its_secret_id_not_to_the_public_name():
+    lease = Lease(30, clock=FakeClock())
+    _, _, alice_id = lease.acquire("alice")
+    assert lease.info().holder == "alice"  # the name is public (GET /api/lease shows it) ...
+    for stolen in (None, "", "guess", alice_id[:-1]):  # ... so knowing it gives nothing
+        with pytest.raises(LeaseConflict, match="does not carry that lease's id"):
+            lease.acquire("alice", stolen)
+        with pytest.raises(LeaseConflict):
+            lease.release("alice", stolen)
+    with pytest.raises(LeaseConflict):  # nor does the id under another name
+        lease.acquire("mallory", alice_id)
+    assert lease.acquire("alice", alice_id)[2] == alice_id
 
 
 def test_non_finite_numbers_are_located():

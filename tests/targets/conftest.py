@@ -27,6 +27,7 @@ import httpx
 import pytest
 
 from afm.targets.protocol import PROTOCOL_VERSION, BackendHello, FrameDecoder, Ping, decode, encode
+from tests.service.conftest import keep_lease_id
 
 #: process start-up is seconds on a quiet machine; CI machines are not always quiet
 START_TIMEOUT_S = 90.0
@@ -147,7 +148,9 @@ class Service:
     def client(self, name: str = "tests") -> httpx.Client:
         """An HTTP client authorised as operator ``name``."""
         headers = {"X-AFM-Client": name, "Authorization": f"Bearer {self.token}"}
-        return httpx.Client(base_url=self.url, headers=headers, timeout=30)
+        client = httpx.Client(base_url=self.url, headers=headers, timeout=30)
+        client.event_hooks["response"].append(lambda r: keep_lease_id(client, r))
+        return client
 
     def wait_ready(self) -> Service:
         self.url = self.proc.wait_line(r"afm serve: (http://\S+)")[1]

@@ -10,7 +10,15 @@ import pytest
 from websockets.asyncio.server import serve
 
 from afm_shared.schemas import EventMsg, StateMsg, SweepRequest, TelemetryFrame, TelemetryHello
-from afm_ui.backend_client import BackendClient, BackendError, Backoff, parse_message, stream_telemetry
+from afm_ui.backend_client import (
+    LEASE_HEADER,
+    BackendClient,
+    BackendError,
+    Backoff,
+    Session,
+    parse_message,
+    stream_telemetry,
+)
 from tests.aio import run_in_own_loop
 
 from .test_state import frame, loop_state
@@ -19,7 +27,11 @@ TOKEN = "t" * 32
 
 
 def client_with(handler) -> BackendClient:
-    return BackendClient("http://backend:8000", TOKEN, transport=httpx.MockTransport(handler))
+    return BackendClient("http://backend:8000", transport=httpx.MockTransport(handler))
+
+
+def tab(name: str = "ui-h:1-tab-0", token: str | None = TOKEN) -> Session:
+    return Session(name, token)
 
 
 def run(coro):
@@ -37,8 +49,8 @@ def test_control_requests_carry_the_tabs_name_and_the_token():
 
     async def go():
         c = client_with(handler)
-        accepted = await c.set_force_setpoint("ui-h:1-tab-0", -0.3)
-        sweep = await c.start_sweep("ui-h:1-tab-0", SweepRequest(omega_rad_s=5, amplitude_m=4e-8, cycles=1))
+        accepted = await c.set_force_setpoint(tab(), -0.3)
+        sweep = await c.start_sweep(tab(), SweepRequest(omega_rad_s=5, amplitude_m=4e-8, cycles=1))
         await c.aclose()
         return accepted, sweep
 
@@ -50,6 +62,145 @@ def test_control_requests_carry_the_tabs_name_and_the_token():
     assert json.loads(seen[1].content)["amplitude_m"] == 4e-8  # SI on the wire
 
 
+def test_a_tab_that_is_not_logged_in_sends_no_control_request():
+    seen: list[httpx.Request] = []
+
+    async def go():
+        c = client_with(lambda request: seen.append(request) or httpx.Response(200, json={}))
+        try:
+            await c.land(tab(token=None))
+        finally:
+            await c.aclose()
+
+    with pytest.raises(BackendError, match="not logged in") as info:
+        run(go())
+    assert info.value.status == 401 and seen == []
+
+
+def lease_json(holder: str | None, **extra) -> dict:
+    return {"held": holder is not None, "holder": holder, "duration_s": 30.0, **extra}
+
+
+def test_the_lease_id_is_kept_per_tab_sent_back_and_forgotten_on_release():
+    seen: list[httpx.Request] = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        seen.append(request)
+        name = request.headers["X-AFM-Client"]
+        if request.url.path == "/api/lease" and request.method == "POST":
+            return httpx.Response(200, json=lease_json(name, lease_id=f"secret-of-{name}"))
+        if request.url.path == "/api/lease":
+            return httpx.Response(200, json=lease_json(None))
+        return httpx.Response(200, json={"delta_f_hz": -0.2}, headers={LEASE_HEADER: f"renewed-{name}"})
+
+    a, b = tab("tab-a"), tab("tab-b")
+
+    async def go():
+        c = client_with(handler)
+        info = await c.take_control(a)  # the lease_id field is not part of LeaseInfo: taken out first
+        assert info.holder == "tab-a" and a.lease_id == "secret-of-tab-a" and b.lease_id is None
+        await c.set_force_setpoint(a, -0.2)  # sends it; the response's header replaces it
+        assert a.lease_id == "renewed-tab-a"
+        await c.set_force_setpoint(b, -0.2)  # the other tab sent none (it had none)
+        await c.release_control(a)
+        await c.aclose()
+
+    run(go())
+    sent = [(r.method, r.url.path, r.headers["X-AFM-Client"], r.headers.get(LEASE_HEADER)) for r in seen]
+    assert sent == [
+        ("POST", "/api/lease", "tab-a", None),
+        ("POST", "/api/loop/force-setpoint", "tab-a", "secret-of-tab-a"),
+        ("POST", "/api/loop/force-setpoint", "tab-b", None),
+        ("DELETE", "/api/lease", "tab-a", "renewed-tab-a"),
+    ]
+    assert a.lease_id is None and b.lease_id == "renewed-tab-b"
+
+
+def test_without_lease_ids_from_the_backend_none_are_sent():
+    seen: list[httpx.Request] = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        seen.append(request)
+        return httpx.Response(200, json=lease_json(request.headers["X-AFM-Client"]))
+
+    s = tab()
+
+    async def go():
+        c = client_with(handler)
+        await c.take_control(s)
+        await c.take_control(s)
+        await c.aclose()
+
+    run(go())
+    assert s.lease_id is None and all(LEASE_HEADER not in r.headers for r in seen)
+
+
+@pytest.mark.parametrize(
+    ("status", "detail", "logged_out"),
+    [
+        (409, "control is held by 'ui-h:1-tab-7' until 2026-01-01T00:00:00Z (20 s left)", False),
+        (401, "invalid operator token", True),
+    ],
+)
+def test_a_refused_lease_or_token_forgets_the_lease_id(status, detail, logged_out):
+    s = Session("tab", TOKEN, lease_id="old-secret")
+
+    async def go():
+        c = client_with(lambda request: httpx.Response(status, json={"detail": detail}))
+        try:
+            await c.land(s)
+        finally:
+            await c.aclose()
+
+    with pytest.raises(BackendError):
+        run(go())
+    assert s.lease_id is None and s.logged_in is not logged_out
+
+
+def test_a_mode_refusal_keeps_the_lease_id():
+    s = Session("tab", TOKEN, lease_id="secret")
+
+    async def go():
+        c = client_with(lambda request: httpx.Response(409, json={"detail": "the tip is not retracted"}))
+        try:
+            await c.land(s)
+        finally:
+            await c.aclose()
+
+    with pytest.raises(BackendError):
+        run(go())
+    assert s.lease_id == "secret" and s.logged_in
+
+
+@pytest.mark.parametrize(("status", "accepted"), [(200, True), (409, True), (401, False)])
+def test_a_token_is_checked_without_taking_control(status, accepted):
+    seen: list[httpx.Request] = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        seen.append(request)
+        body = lease_json(None) if status == 200 else {"detail": "control is held by 'x'" if status == 409 else "no"}
+        return httpx.Response(status, json=body)
+
+    s = tab(token=None)
+
+    async def go():
+        c = client_with(handler)
+        try:
+            await c.verify_token(s, "typed-token")
+        finally:
+            await c.aclose()
+
+    if accepted:
+        run(go())
+    else:
+        with pytest.raises(BackendError) as info:
+            run(go())
+        assert info.value.status == 401
+    assert [(r.method, r.url.path) for r in seen] == [("DELETE", "/api/lease")]
+    assert seen[0].headers["Authorization"] == "Bearer typed-token"
+    assert s.token is None  # checking is not logging in: the login panel stores it
+
+
 def test_retract_never_depends_on_the_token():
     seen: list[httpx.Request] = []
 
@@ -59,7 +210,7 @@ def test_retract_never_depends_on_the_token():
 
     async def go():
         c = client_with(handler)
-        await c.retract("ui-h:1-tab-3", "operator")
+        await c.retract(tab("ui-h:1-tab-3"), "operator")
         await c.aclose()
 
     run(go())
@@ -83,7 +234,7 @@ def test_refusals_raise_backend_errors_an_operator_can_read(status, body, words)
     async def go():
         c = client_with(lambda request: httpx.Response(status, json=body))
         try:
-            await c.set_selector("tab", "force")
+            await c.set_selector(tab("tab"), "force")
         finally:
             await c.aclose()
 
@@ -109,8 +260,8 @@ def test_an_unreachable_backend_is_said_so():
 
 
 def test_telemetry_url_follows_the_backend_url():
-    assert BackendClient("https://afm.lab:9000/base", None).telemetry_url == "wss://afm.lab:9000/base/ws/telemetry"
-    assert BackendClient("http://127.0.0.1:8000/", None).telemetry_url == "ws://127.0.0.1:8000/ws/telemetry"
+    assert BackendClient("https://afm.lab:9000/base").telemetry_url == "wss://afm.lab:9000/base/ws/telemetry"
+    assert BackendClient("http://127.0.0.1:8000/").telemetry_url == "ws://127.0.0.1:8000/ws/telemetry"
 
 
 def hello_text() -> str:
@@ -222,3 +373,42 @@ def test_a_refused_connection_is_reported_and_retried():
 
     sink = run(go())
     assert len(sink.losses) >= 2 and "refuses connections" in sink.losses[0]
+
+
+def test_a_cancellation_turned_into_a_timeout_still_stops_the_telemetry_task(monkeypatch):
+    """Python 3.11: a task cancelled just as a timeout expires sees TimeoutError, not CancelledError."""
+    import afm_ui.backend_client as bc
+
+    entered = asyncio.Event()
+    attempts = []
+
+    class TimesOutWhenCancelled:
+        async def __aenter__(self):
+            attempts.append(1)
+            entered.set()
+            try:
+                await asyncio.Event().wait()
+            except asyncio.CancelledError:
+                if len(attempts) > 1:
+                    raise
+                raise TimeoutError from None  # what asyncio.timeout() does when both happen at once
+
+        async def __aexit__(self, *exc):
+            return False
+
+    monkeypatch.setattr(bc, "connect", lambda *a, **k: TimesOutWhenCancelled())
+
+    class Sink:
+        def on_message(self, msg): ...
+
+        def on_disconnected(self, reason, attempts, retry_in_s): ...
+
+    async def go():
+        task = asyncio.create_task(stream_telemetry("ws://backend/ws/telemetry", 1000, Sink()))
+        await asyncio.wait_for(entered.wait(), 5)
+        task.cancel()
+        done, _ = await asyncio.wait({task}, timeout=5)
+        assert done, "the cancelled telemetry task went on reconnecting"
+        assert task.cancelled() and len(attempts) == 1
+
+    run(go())

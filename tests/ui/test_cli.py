@@ -90,3 +90,18 @@ def test_console_scripts_are_declared():
     text = (ROOT / "frontend" / "pyproject.toml").read_text()
     assert 'afm-ui = "afm_ui.cli:main"' in text
     assert (ROOT / "frontend" / "afm_ui" / "__main__.py").exists()
+
+
+def test_a_login_link_needs_the_operator_token(tmp_path, monkeypatch, capsys):
+    from afm_ui.cli import main
+
+    monkeypatch.delenv("AFM_OPERATOR_TOKEN", raising=False)
+    monkeypatch.setenv("AFM_DATA_DIR", str(tmp_path))  # no operator-token file there
+    assert main(["--login-link", "--port", "1"]) == 2
+    assert "--login-link needs the operator token" in capsys.readouterr().err
+
+
+def test_login_link_and_allowed_hosts_are_options():
+    args = build_parser().parse_args(["--login-link", "--allowed-host", "lab.example", "--allowed-host", "p:443"])
+    assert args.login_link and args.allowed_host == ["lab.example", "p:443"]
+    assert not build_parser().parse_args([]).login_link

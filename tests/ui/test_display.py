@@ -89,7 +89,7 @@ def test_status_lines_say_who_holds_control_and_whether_the_backend_is_there():
     assert 'data-up="0"' in lost and "Reconnecting by itself (attempt 3" in lost
     assert "You hold control" in lease_html("me", "me", True)
     assert "control is held by other" in lease_html("other", "me", True)
-    assert "no operator token" in lease_html(None, "me", False)
+    assert "log in with the operator token" in lease_html(None, "me", False)
     html = loop_html(loop_state(mode="force_control", online_controller="force", phase="force"))
     assert 'data-mode="force_control"' in html and "Force control" in html and 'data-controller="force"' in html
 

@@ -1,9 +1,12 @@
 """``afm dashboard``: the whole product on one machine: the service on the simulated AFM and the UI.
 
 Two processes, as in production (the UI never shares the service's
-process): ``afm serve`` first, then, once it answers, the UI pointed at it
-with the service's operator token. Ctrl-C (or SIGTERM) stops both; if one
-of them ends, the other is stopped too.
+process): ``afm serve`` first, then, once it answers, the UI pointed at it.
+The UI reads the service's operator token only to print a one-time login
+link: the first browser tab opening it is logged in as operator, and the
+link is then spent. Every other tab watches until it logs in with the
+operator token (``DATA_DIR/operator-token``). Ctrl-C (or SIGTERM) stops
+both; if one of them ends, the other is stopped too.
 """
 
 from __future__ import annotations
@@ -68,6 +71,7 @@ def run_dashboard_cmd(args) -> int:
                 str(args.ui_port),
                 "--token-file",
                 str(data / "operator-token"),
+                "--login-link",
             ],
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
@@ -75,7 +79,14 @@ def run_dashboard_cmd(args) -> int:
         )
         procs.append(ui)
         ui_url = _wait_url(ui, r"(http://\S+:\d+)", 60)
-        print(f"\nAFM dashboard ready: open {ui_url} in your browser (service {url}). Ctrl-C stops both.", flush=True)
+        link = _wait_url(ui, r"one-time login link .*: (http://\S+)", 30)
+        print(
+            f"\nAFM dashboard ready (service {url}, UI {ui_url}). Ctrl-C stops both.\n"
+            f"Open this one-time link to operate (it logs in the first tab that opens it, then is spent):\n"
+            f"    {link}\n"
+            f"Other tabs watch until they log in with the operator token ({data / 'operator-token'}).",
+            flush=True,
+        )
         for p in procs:  # keep forwarding their output: a full pipe would block them
             threading.Thread(target=lambda p=p: [sys.stdout.write(line) for line in p.stdout], daemon=True).start()
         signal.signal(signal.SIGTERM, _interrupt)

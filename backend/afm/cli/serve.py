@@ -48,6 +48,13 @@ def register(sub) -> None:
         metavar="DIR",
         help="data folder: database and operator token (default $AFM_DATA_DIR or ~/.local/share/afm)",
     )
+    p.add_argument(
+        "--allowed-host",
+        action="append",
+        metavar="NAME",
+        help="a Host name clients use to reach the service, on top of this machine's loopback names and --host "
+        "(repeatable; also AFM_ALLOWED_HOSTS, comma-separated; '*' accepts any: no DNS-rebinding protection)",
+    )
     p.set_defaults(run=run_serve_cmd)
 
 
@@ -71,7 +78,12 @@ def run_serve_cmd(args) -> int:
     from afm.service.settings import Settings
 
     settings = Settings.from_env(
-        host=args.host, port=args.port, target=args.target, data_dir=args.data, sim_file=args.sim
+        host=args.host,
+        port=args.port,
+        target=args.target,
+        data_dir=args.data,
+        sim_file=args.sim,
+        allowed_hosts=tuple(args.allowed_host) if args.allowed_host else None,
     )
     if settings.sim_file is not None:  # a bad file is exit 2 before anything is bound or imported
         from afm.simulation.config import load_sim_config

@@ -19,7 +19,7 @@ from afm.analysis.margins import stability_margins
 from afm.analysis.specs import SpecCheck, check_specs
 from afm.analysis.step import StepAnalysis, step_analysis
 from afm.errors import SpecError
-from afm.model.actuator import ActuatorFile, load_actuator
+from afm.model.actuator import ActuatorFile, load_actuator, load_named_actuator, parse_actuator
 from afm.model.grid import box_corners, find_in, model_grid
 from afm.model.plant import ModelSet, PlantModel, actuator_model
 from afm.synthesis.compensator import Compensator, design_compensator
@@ -67,6 +67,25 @@ def _fmt(x: float | None, scale: float = 1.0, digits: int = 2) -> str:
 
 def _finite_or_none(x: float) -> float | None:
     return float(x) if np.isfinite(x) else None
+
+
+def spec_actuator(spec: DesignSpec) -> ActuatorFile:
+    """The actuator model a spec designs on: inline, a shipped one by name, a file, or the bundled default.
+
+    The inline model (``actuator_model``) is validated as :func:`load_actuator`
+    validates a file. ``actuator_file`` is read as given (the command line
+    resolves it against the spec file; the service refuses it).
+
+    Raises
+    ------
+    ModelFileError
+        The model is invalid, unknown or unreadable; the message names the field.
+    """
+    if spec.actuator_model is not None:
+        return parse_actuator(spec.actuator_model, source="actuator_model")
+    if spec.actuator_name is not None:
+        return load_named_actuator(spec.actuator_name)
+    return load_actuator(spec.actuator_file)
 
 
 def resolve_model(params: ActuatorFile, ref: ModelRef) -> PlantModel:
@@ -274,7 +293,7 @@ def run_design(spec: DesignSpec, *, workers: int = 1, progress: Progress | None 
     -------
     DesignDocument
     """
-    params = load_actuator(spec.actuator_file)
+    params = spec_actuator(spec)
     grid = model_grid(params)
 
     def index_of(m: PlantModel) -> int | None:

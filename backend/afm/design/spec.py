@@ -38,7 +38,11 @@ def load_spec(path: str | Path) -> DesignSpec:
         raise SpecError(f"cannot read spec file {p}: {exc}") from None
     except json.JSONDecodeError as exc:
         raise SpecError(f"spec file {p} is not valid JSON: {exc}") from None
-    return parse_spec(raw, str(p))
+    spec = parse_spec(raw, str(p))
+    if spec.actuator_file is not None and not Path(spec.actuator_file).is_absolute():
+        # a model file named by a spec file is found beside it, wherever the command runs
+        spec = spec.model_copy(update={"actuator_file": str(p.parent / spec.actuator_file)})
+    return spec
 
 
 def parse_spec(raw: object, source: str = "spec") -> DesignSpec:

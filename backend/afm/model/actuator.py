@@ -132,6 +132,19 @@ def default_actuator_path() -> Path:
     return Path(str(resources.files("afm") / "data" / "actuators" / "slc1720.json"))
 
 
+def actuator_names() -> list[str]:
+    """Names of the models the tool ships (``slc1720``): what a spec's ``actuator_name`` may say."""
+    folder = resources.files("afm") / "data" / "actuators"
+    return sorted(p.name.removesuffix(".json") for p in folder.iterdir() if p.name.endswith(".json"))
+
+
+def load_named_actuator(name: str) -> ActuatorFile:
+    """A shipped model by name (see :func:`actuator_names`); only those files are ever read."""
+    if name not in actuator_names():
+        raise ModelFileError(f"unknown actuator model {name!r}; available: {', '.join(actuator_names())}")
+    return load_actuator(Path(str(resources.files("afm") / "data" / "actuators" / f"{name}.json")))
+
+
 def load_actuator(path: str | Path | None = None) -> ActuatorFile:
     """Read and validate an actuator model file.
 

@@ -171,13 +171,29 @@ def detrend(t: np.ndarray, z: np.ndarray, df: np.ndarray, far_fraction: float = 
     slope_hz_per_s : float
         The drift rate that was removed.
     """
+    line = drift_line(t, z, df, far_fraction)
+    return remove_drift(t, df, line), 0.0 if line is None else float(line[2])
+
+
+def drift_line(
+    t: np.ndarray, z: np.ndarray, df: np.ndarray, far_fraction: float = 0.3
+) -> tuple[float, float, float] | None:
+    """The drift :func:`detrend` removes, as ``(t0, a, b)``: ``a + b (t - t0)`` Hz; None for < 4 samples."""
     if t.size < 4:
-        return df.copy(), 0.0
+        return None
     far = z <= np.quantile(z, far_fraction)
     if far.sum() < 4:
         far = np.ones_like(z, dtype=bool)
     b, a = np.polyfit(t[far] - t[0], df[far], 1)
-    return df - (a + b * (t - t[0])), float(b)
+    return t[0], a, b
+
+
+def remove_drift(t: np.ndarray, df: np.ndarray, line: tuple[float, float, float] | None) -> np.ndarray:
+    """``df`` without the drift ``line`` of :func:`drift_line`; works on any slice of the record alike."""
+    if line is None:
+        return df.copy()
+    t0, a, b = line
+    return df - (a + b * (t - t0))
 
 
 @dataclass(frozen=True)
@@ -261,6 +277,11 @@ def sweep_columns(t, z_ref, z, df, u, omega_rad_s: float, detrend_on: bool = Tru
 
 def write_sweep_csv(columns: dict[str, np.ndarray], metadata: dict[str, object]) -> str:
     """The approach/retract CSV: ``# key: value`` metadata lines, then a header and the rows (SI units)."""
+    return sweep_csv_head(metadata) + sweep_csv_rows(columns)
+
+
+def sweep_csv_head(metadata: dict[str, object]) -> str:
+    """The CSV's metadata lines and column header (:func:`write_sweep_csv` without its rows)."""
     out = io.StringIO()
     out.write("# afm approach/retract curve (format afm-sweep-csv/1)\n")
     out.write(
@@ -270,6 +291,12 @@ def write_sweep_csv(columns: dict[str, np.ndarray], metadata: dict[str, object])
     for k, v in metadata.items():
         out.write(f"# {k}: {v}\n")
     out.write(",".join(SWEEP_CSV_COLUMNS) + "\n")
+    return out.getvalue()
+
+
+def sweep_csv_rows(columns: dict[str, np.ndarray]) -> str:
+    """The CSV lines of these samples: a record streams as the rows of its blocks one after the other."""
+    out = io.StringIO()
     br = np.asarray(columns["branch"], dtype=int)
     cyc = np.asarray(columns["cycle"], dtype=int)
     num = np.column_stack([columns[c] for c in SWEEP_CSV_COLUMNS[:6]])

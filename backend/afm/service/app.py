@@ -11,6 +11,8 @@
 ``target``          the live-loop target (:class:`afm.targets.base.Target`), or None
 ``events``          the :class:`~afm.service.live.EventHub` (loop events to clients and the audit log)
 ``writer``          the :class:`~afm.service.live.Writer` thread of the loop's store writes
+``safety``          the executor of retract commands (its own threads: a flood of requests that
+                    exhausts the shared thread pool cannot hold up a retract)
 ``started_at``      ``time.monotonic()`` at creation (health's uptime)
 """
 
@@ -18,8 +20,10 @@ from __future__ import annotations
 
 import asyncio
 import json
+import sqlite3
 import time
 from collections.abc import AsyncIterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request
@@ -29,12 +33,14 @@ from fastapi.responses import JSONResponse
 import afm
 from afm.design import default_design_path, parse_design
 from afm.errors import AFMError
+from afm.service import methods
+from afm.service.boundary import RequestBoundary
 from afm.service.jobs import JobRunner
-from afm.service.live import EventHub, Writer
+from afm.service.live import EventHub, Writer, storage_reason
 from afm.service.routers import designs, events, health, jobs, lease, loop, sweeps, telemetry
 from afm.service.routers.loop import LOOP_DESIGN_KEY
-from afm.service.security import Lease, resolve_operator_token
-from afm.service.settings import Settings, SettingsError
+from afm.service.security import Lease, install_log_scrubber, prepare_data_folder, resolve_operator_token
+from afm.service.settings import Settings
 from afm.store import BUNDLED_DESIGN_ID, DesignMeta, Store, UnknownIdError
 from afm.targets.base import TargetOffline
 
@@ -72,10 +78,8 @@ def create_app(settings: Settings, target: object | None = None, *, live_loop: b
     StoreError
         The database is held by another process or cannot be opened.
     """
-    try:
-        settings.data_dir.mkdir(parents=True, exist_ok=True, mode=0o700)
-    except OSError as exc:
-        raise SettingsError(f"cannot use the data folder {settings.data_dir}: {exc.strerror}") from None
+    prepare_data_folder(settings.data_dir)  # this user's, private, writable: else a SettingsError
+    install_log_scrubber()  # credentials in a URL never reach the access log
     token, token_source = resolve_operator_token(settings)
     store = Store.open(settings.database_file)
     try:
@@ -83,9 +87,10 @@ def create_app(settings: Settings, target: object | None = None, *, live_loop: b
     except BaseException:
         store.close()
         raise
-    runner = JobRunner(store)
+    runner = JobRunner(store, time_limit_s=settings.job_time_limit_s)
     writer = Writer()
     hub = EventHub(store, writer)
+    safety = ThreadPoolExecutor(max_workers=2, thread_name_prefix="afm-retract")
     if target is None and live_loop:
         try:
             target = make_target(settings, store)
@@ -114,6 +119,7 @@ def create_app(settings: Settings, target: object | None = None, *, live_loop: b
                 unsubscribe()
                 target.stop()
             runner.close()
+            safety.shutdown(wait=True)
             writer.close()
             store.close()
 
@@ -127,13 +133,22 @@ def create_app(settings: Settings, target: object | None = None, *, live_loop: b
     app.state.target = target
     app.state.events = hub
     app.state.writer = writer
+    app.state.safety = safety
     app.state.started_at = time.monotonic()
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(UnknownIdError, _unknown_id)
     app.add_exception_handler(TargetOffline, _target_offline)
     app.add_exception_handler(AFMError, _domain_error)
+    app.add_exception_handler(sqlite3.Error, _storage_error)
+    methods.install(app)  # a 405 lists every method of its path in Allow
     for module in (health, lease, designs, jobs, loop, sweeps, events, telemetry):
         app.include_router(module.router)
+    app.add_middleware(
+        RequestBoundary,
+        allowed_hosts=settings.host_names,
+        control_body_bytes=settings.control_body_bytes,
+        upload_body_bytes=settings.upload_body_bytes,
+    )
     return app
 
 
@@ -199,3 +214,8 @@ def _target_offline(request: Request, exc: TargetOffline) -> JSONResponse:
 def _domain_error(request: Request, exc: AFMError) -> JSONResponse:
     """A domain error a route did not map itself: the request cannot be done as given."""
     return JSONResponse(status_code=400, content={"detail": str(exc)})
+
+
+def _storage_error(request: Request, exc: sqlite3.Error) -> JSONResponse:
+    """The database failed under a route (a full disk, a damaged page): 503 saying so, not a bare 500."""
+    return JSONResponse(status_code=503, content={"detail": f"the service's store failed: {storage_reason(exc)}"})

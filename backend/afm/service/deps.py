@@ -67,19 +67,71 @@ async def client_name(
     return x_afm_client
 
 
-async def require_token(
-    request: Request, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
-) -> None:
-    """401 unless the request carries ``Authorization: Bearer <operator token>``."""
-    if credentials is None:
+def check_token(request: Request) -> None:
+    """401 unless the request carries ``Authorization: Bearer <operator token>``.
+
+    Reads the header only, so that it can run before the body is read
+    (:class:`afm.service.routers.FiniteJSONRoute` does).
+    """
+    scheme, _, given = request.headers.get("authorization", "").partition(" ")
+    if scheme.lower() != "bearer" or not given.strip():
         raise HTTPException(
             401,
             "operator token required: send 'Authorization: Bearer <token>' "
             "(the token is AFM_OPERATOR_TOKEN, or the content of DATA_DIR/operator-token)",
             headers={"WWW-Authenticate": "Bearer"},
         )
-    if not tokens_match(credentials.credentials, request.app.state.operator_token):
+    if not tokens_match(given.strip(), request.app.state.operator_token):
         raise HTTPException(401, "invalid operator token", headers={"WWW-Authenticate": "Bearer"})
+
+
+async def require_token(
+    request: Request, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
+) -> None:
+    """:func:`check_token` as a dependency (``credentials`` documents the scheme in OpenAPI)."""
+    check_token(request)
+
+
+#: response and request header of the secret that binds the control lease to its holder
+LEASE_HEADER = "X-AFM-Lease"
+
+
+async def lease_id(
+    x_afm_lease: Annotated[
+        str | None,
+        Header(
+            alias=LEASE_HEADER,
+            max_length=64,
+            description="the lease id of the response that granted control (each control response carries it); "
+            "without it a request cannot renew or release a lease held under its client name",
+        ),
+    ] = None,
+) -> str | None:
+    return x_afm_lease
+
+
+class Audit:
+    """Writes a command's audit record; a record that fails becomes a warning on the answer, never an error.
+
+    The command has run when its record is written: answering 500 then
+    would tell the operator that the tip did not move when it did. The
+    warning goes out as an ``X-AFM-Warning`` header (added by
+    :class:`afm.service.boundary.RequestBoundary`), and the failed write is
+    announced by a ``storage_fault`` event.
+    """
+
+    def __init__(self, request: Request):
+        self._request = request
+
+    def __call__(self, kind: str, message: str, origin: str, detail: dict | None = None) -> str | None:
+        warning = self._request.app.state.events.record(kind, message, origin, detail)
+        if warning is not None:
+            self._request.state.warnings = [*getattr(self._request.state, "warnings", []), warning]
+        return warning
+
+
+def get_audit(request: Request) -> Audit:
+    return Audit(request)
 
 
 @dataclass(frozen=True)
@@ -88,25 +140,32 @@ class Operator:
 
     client: str
     lease: LeaseInfo
+    lease_id: str
 
 
 def require_operator(
     _: Annotated[None, Depends(require_token)],
     client: Annotated[str, Depends(client_name)],
+    given_lease_id: Annotated[str | None, Depends(lease_id)],
     lease: Annotated[Lease, Depends(get_lease)],
-    store: Annotated[Store, Depends(get_store)],
+    request: Request,
 ) -> Operator:
     """Token check, then acquire or renew the control lease for this client (409 if another holds it).
 
-    Taking control is logged (renewals are not: a client renews every few seconds).
+    The response carries the lease id (``X-AFM-Lease``), which the client
+    sends with its next control requests. Taking control is logged
+    (renewals are not: a client renews every few seconds).
     """
     try:
-        info, new = lease.acquire(client)
+        info, new, secret = lease.acquire(client, given_lease_id)
     except LeaseConflict as exc:
         raise HTTPException(409, str(exc)) from None
+    # on every answer, errors included (RequestBoundary adds it): a request that took the lease and
+    # then failed (an unknown job id, a refused command) must not leave its client locked out
+    request.state.lease_id = secret
     if new:
-        store.log_event("lease_acquired", f"operator control taken by {client!r}", origin=client)
-    return Operator(client, info)
+        Audit(request)("lease_acquired", f"operator control taken by {client!r}", origin=client)
+    return Operator(client, info, secret)
 
 
 async def get_target(request: Request):
@@ -123,6 +182,8 @@ StoreDep = Annotated[Store, Depends(get_store)]
 TargetDep = Annotated[object, Depends(get_target)]
 JobsDep = Annotated[JobRunner, Depends(get_jobs)]
 LeaseDep = Annotated[Lease, Depends(get_lease)]
+LeaseIdDep = Annotated[str | None, Depends(lease_id)]
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 OperatorDep = Annotated[Operator, Depends(require_operator)]
+AuditDep = Annotated[Audit, Depends(get_audit)]
 ClientDep = Annotated[str, Depends(client_name)]

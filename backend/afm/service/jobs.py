@@ -48,6 +48,10 @@ class JobConflict(AFMError):
     """The job cannot do that in its current state (the service answers 409)."""
 
 
+class QueueFull(AFMError):
+    """A client has as many unfinished jobs as it may have (the service answers 429)."""
+
+
 def design_worker(spec_json: str, conn: Connection, parent_pid: int) -> None:
     """Body of a worker process: synthesise the design and report over ``conn``.
 
@@ -96,6 +100,10 @@ class JobRunner:
     context : str
         Multiprocessing start method; ``"spawn"`` so that the worker
         inherits nothing of the service's threads.
+    time_limit_s : float or None
+        Wall time a job may run (from its worker's start); a job still
+        running then has its worker terminated, as a cancel does, and fails
+        saying so. None: no limit.
 
     Notes
     -----
@@ -105,8 +113,10 @@ class JobRunner:
     ``loop.call_soon_threadsafe`` rather than doing slow work in them.
     """
 
-    def __init__(self, store: Store, *, context: str = "spawn"):
+    def __init__(self, store: Store, *, context: str = "spawn", time_limit_s: float | None = None):
         self._store = store
+        self._time_limit_s = time_limit_s
+        self._active: dict[str, str] = {}  # job id -> origin, of the jobs queued or running (under _lock)
         self._ctx = multiprocessing.get_context(context)
         self._pending: queue.SimpleQueue[str | None] = queue.SimpleQueue()
         self._lock = threading.Lock()  # every state change of a job happens under it
@@ -123,10 +133,29 @@ class JobRunner:
         self._thread = threading.Thread(target=self._dispatch, name="afm-design-jobs", daemon=True)
         self._thread.start()
 
-    def submit(self, spec: DesignSpec, *, origin: str) -> JobRecord:
-        """Queue a design of ``spec`` (already validated); returns the queued job."""
+    def active_count(self, origin: str) -> int:
+        """Jobs of ``origin`` queued or running."""
+        with self._lock:
+            return sum(1 for o in self._active.values() if o == origin)
+
+    def submit(self, spec: DesignSpec, *, origin: str, max_active: int | None = None) -> JobRecord:
+        """Queue a design of ``spec`` (already validated); returns the queued job.
+
+        Raises
+        ------
+        QueueFull
+            ``origin`` already has ``max_active`` jobs queued or running.
+        """
         job_id = uuid.uuid4().hex
-        rec = self._store.jobs.create(job_id, "design", spec.model_dump(mode="json"))
+        with self._lock:
+            mine = sum(1 for o in self._active.values() if o == origin)
+            if max_active is not None and mine >= max_active:
+                raise QueueFull(
+                    f"client {origin!r} has {mine} design jobs queued or running, the most a client may have "
+                    f"({max_active}): wait for one to finish or cancel one"
+                )
+            rec = self._store.jobs.create(job_id, "design", spec.model_dump(mode="json"))
+            self._active[job_id] = origin
         self._store.log_event(
             "job_submitted",
             f"design job {job_id} for spec {spec.name!r} queued",
@@ -151,6 +180,7 @@ class JobRunner:
             if rec.finished:
                 raise JobConflict(f"job {job_id} is already {rec.state}; only queued or running jobs can be cancelled")
             self._store.jobs.finish(job_id, "cancelled", f"cancelled by {origin}")
+            self._active.pop(job_id, None)
             if self._running is not None and self._running.job_id == job_id:
                 self._running.process.terminate()
         self._store.log_event(
@@ -185,6 +215,7 @@ class JobRunner:
                 return
             rec = self._store.jobs.get(job_id)
             if rec.state != "queued":  # cancelled while it waited
+                self._active.pop(job_id, None)
                 return
             receiver, sender = self._ctx.Pipe(duplex=False)
             proc = self._ctx.Process(
@@ -211,9 +242,20 @@ class JobRunner:
         self._settle(job_id, outcome, proc.exitcode)
 
     def _follow(self, job_id: str, receiver: Connection) -> tuple | None:
-        """Relay the worker's progress until its result; None if it died without one."""
+        """Relay the worker's progress until its result; None if it died without one.
+
+        Past the time limit the worker is terminated (as a cancel does) and the
+        job's outcome is a failure saying so.
+        """
+        deadline = None if self._time_limit_s is None else time.monotonic() + self._time_limit_s
         while True:
             try:
+                # checked before every message: a busy worker reports ten times a second, on and on
+                if deadline is not None:
+                    if time.monotonic() >= deadline:
+                        return self._stop_overdue(job_id)
+                    if not receiver.poll(max(0.0, min(deadline - time.monotonic(), 1.0))):
+                        continue
                 msg = receiver.recv()
             except (EOFError, OSError):
                 return None
@@ -223,8 +265,21 @@ class JobRunner:
             self._store.jobs.progress(job_id, fraction, message)
             self._notify(job_id, self._store.jobs.get(job_id).progress, message)
 
+    def _stop_overdue(self, job_id: str) -> tuple:
+        """Terminate the worker of a job past the time limit (as a cancel does); the job's failed outcome."""
+        with self._lock:
+            if self._running is not None and self._running.job_id == job_id:
+                self._running.process.terminate()
+        return (
+            "failed",
+            f"stopped after {self._time_limit_s:g} s, the time limit of a design job "
+            "(service setting job_time_limit_s): reduce the search budget (popsize, maxiter, "
+            "max_iterations, analysis_steps) or the number of searched poles",
+        )
+
     def _settle(self, job_id: str, outcome: tuple | None, exitcode: int | None) -> None:
         with self._lock:
+            self._active.pop(job_id, None)
             if self._store.jobs.get(job_id).finished:  # cancelled meanwhile: its result is discarded
                 return
             if outcome is None:
@@ -250,6 +305,7 @@ class JobRunner:
 
     def _finish_if_open(self, job_id: str, state: str, message: str) -> None:
         with self._lock:
+            self._active.pop(job_id, None)
             if not self._store.jobs.get(job_id).finished:
                 self._store.jobs.finish(job_id, state, message)
 

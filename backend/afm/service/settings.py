@@ -91,6 +91,36 @@ class Settings:
         Settings of the simulated instrument (``afm-sim/1``, e.g. with a
         fault scenario); simulated target only. None: every effect on, no
         fault.
+    allowed_hosts : tuple of str
+        Host names (no port) the service answers in the ``Host`` header, on
+        top of this machine's loopback names and ``host``
+        (``AFM_ALLOWED_HOSTS``, comma-separated; ``*`` accepts any).
+        Listening on every interface adds this machine's host name.
+    control_body_bytes, upload_body_bytes : int
+        Largest body of a control request (land, selector, sweep, ...) and
+        of a design specification; larger ones are refused (413) before
+        they are read.
+    max_sweep_duration_s : float
+        Longest sweep a request may ask for (``cycles * 2 pi / omega_rad_s``);
+        longer ones are a 422 naming ``omega_rad_s``.
+    max_sweep_samples : int
+        Most samples a sweep may record (duration times the record rate);
+        more are a 422 naming ``record_rate_hz``. The default is
+        ``max_sweep_duration_s`` at the default 5 kHz record rate (about 135 MB
+        in the store, 230 MB of CSV).
+    job_time_limit_s : float
+        Wall time a design job may run; then it is stopped and failed
+        saying so (the paper preset takes about 11 s on 2 cores).
+    max_jobs_per_client : int
+        Design jobs one ``X-AFM-Client`` may have queued or running; more
+        are a 429 with ``Retry-After``.
+    max_telemetry_clients : int
+        Telemetry WebSocket clients served at once; more are refused with
+        HTTP 503 before the upgrade. Chosen so that the live loop keeps real
+        time with that many clients at 1 kHz: on 2 cores 10-25 such clients
+        were still served at 1 kHz with the loop at most 40 ms late, 50 were
+        not (GET /api/loop 37 ms median, 260 ms worst; ten times the misses).
+        The UI process holds one connection, whatever its number of tabs.
     """
 
     data_dir: Path
@@ -100,6 +130,14 @@ class Settings:
     operator_token: str | None = None
     lease_s: float = 30.0
     sim_file: Path | None = None
+    allowed_hosts: tuple[str, ...] = ()
+    control_body_bytes: int = 16 * 1024
+    upload_body_bytes: int = 1024 * 1024
+    max_sweep_duration_s: float = 600.0
+    max_sweep_samples: int = 3_000_000
+    job_time_limit_s: float = 600.0
+    max_jobs_per_client: int = 4
+    max_telemetry_clients: int = 16
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "data_dir", Path(self.data_dir))
@@ -115,6 +153,20 @@ class Settings:
             raise SettingsError(f"lease duration must be between 0 and 3600 s, got {self.lease_s!r}")
         if self.operator_token is not None:
             check_token_text(self.operator_token, "the operator token")
+        object.__setattr__(self, "allowed_hosts", tuple(h.strip().lower() for h in self.allowed_hosts if h.strip()))
+        _check_limits(self)
+
+    @property
+    def host_names(self) -> frozenset[str]:
+        """The ``Host`` names (no port) this service answers (see ``allowed_hosts``)."""
+        names = {"localhost", "127.0.0.1", "[::1]", *self.allowed_hosts}
+        if self.host in ("0.0.0.0", "::", ""):
+            import socket
+
+            names |= {socket.gethostname().lower(), socket.getfqdn().lower()}
+        else:
+            names.add(f"[{self.host}]" if ":" in self.host else self.host.lower())
+        return frozenset(names)
 
     @property
     def target_spec(self) -> TargetSpec:
@@ -139,8 +191,32 @@ class Settings:
         values: dict = {"data_dir": default_data_dir(env)}
         if env.get("AFM_OPERATOR_TOKEN"):
             values["operator_token"] = env["AFM_OPERATOR_TOKEN"]
+        if env.get("AFM_ALLOWED_HOSTS"):
+            values["allowed_hosts"] = tuple(env["AFM_ALLOWED_HOSTS"].split(","))
         values.update({k: v for k, v in overrides.items() if v is not None})
         return cls(**values)
+
+
+#: range of each limit on work: (lowest, highest, must be an integer)
+_LIMITS: dict[str, tuple[float, float, bool]] = {
+    "control_body_bytes": (1024, 64 * 1024 * 1024, True),
+    "upload_body_bytes": (1024, 64 * 1024 * 1024, True),
+    "max_sweep_duration_s": (1.0, 86400.0, False),
+    "max_sweep_samples": (1000, 100_000_000, True),
+    "job_time_limit_s": (1.0, 86400.0, False),
+    "max_jobs_per_client": (1, 1000, True),
+    "max_telemetry_clients": (1, 10000, True),
+}
+
+
+def _check_limits(settings: Settings) -> None:
+    for name, (lo, hi, integer) in _LIMITS.items():
+        v = getattr(settings, name)
+        ok = isinstance(v, int) if integer else isinstance(v, (int, float)) and math.isfinite(v)
+        if isinstance(v, bool) or not ok or not lo <= v <= hi:
+            kind = "an integer" if integer else "a number"
+            bounds = f"{int(lo)} and {int(hi)}" if integer else f"{lo:g} and {hi:g}"
+            raise SettingsError(f"{name} must be {kind} between {bounds}, got {v!r}")
 
 
 MIN_TOKEN_LENGTH = 16

@@ -45,10 +45,15 @@ class Store:
         ("interrupted by a service restart"): their worker process died with
         the service that ran them. Both are logged as events.
 
+        The file is checked first (``PRAGMA quick_check``): a damaged
+        database is refused at start, with what is wrong, rather than served
+        until a read of the damaged pages fails.
+
         Raises
         ------
         StoreError
-            Another process holds the folder, or the file cannot be used.
+            Another process holds the folder, the folder is read-only, or the file is damaged or not a
+            database this version can use.
         """
         store = cls(Database(path))
         n_sweeps = store.sweeps.interrupt_running()

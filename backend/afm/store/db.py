@@ -14,6 +14,7 @@ brought up to date and a failed migration leaves it at the previous version.
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import json
 import math
@@ -221,9 +222,12 @@ class Database:
             mode = conn.execute("PRAGMA journal_mode = WAL").fetchone()[0]
             if mode != "wal":
                 raise StoreError(f"{self.path}: cannot switch the database to WAL mode (got {mode!r})")
+            check_integrity(conn, self.path)
             migrate(conn)
         except sqlite3.DatabaseError as exc:
             self.close()
+            if _read_only(self.path):
+                raise StoreError(_read_only_message(self.path)) from None
             raise StoreError(f"{self.path} is not a usable SQLite database: {exc}") from None
         except BaseException:
             self.close()
@@ -299,8 +303,50 @@ class Database:
         os.close(self._lock_fd)
 
 
+#: problems of ``PRAGMA quick_check`` quoted in the refusal (a damaged file may have thousands)
+QUICK_CHECK_SHOWN = 3
+
+
+def check_integrity(conn: sqlite3.Connection, path: Path) -> None:
+    """``PRAGMA quick_check`` at open: a damaged file is refused with what is wrong, not served until a 500.
+
+    Raises
+    ------
+    StoreError
+        The check found problems (the first few are quoted) or could not read the file.
+    """
+    try:
+        rows = [r[0] for r in conn.execute(f"PRAGMA quick_check({QUICK_CHECK_SHOWN})").fetchall()]
+    except sqlite3.DatabaseError as exc:
+        rows = [str(exc)]
+    if rows == ["ok"]:
+        return
+    raise StoreError(
+        f"the database {path} is damaged (PRAGMA quick_check: {'; '.join(rows)}): the service does not start on "
+        "it. Restore it from a backup, or move it away (with its -wal and -shm files) to start with an empty "
+        "database; `sqlite3 afm.sqlite3 .recover` may save what is readable"
+    )
+
+
+def _read_only(path: Path) -> bool:
+    folder = path.parent
+    return (folder.is_dir() and not os.access(folder, os.W_OK)) or (path.exists() and not os.access(path, os.W_OK))
+
+
+def _read_only_message(path: Path) -> str:
+    return (
+        f"the data folder {path.parent} is read-only: the service writes its database ({path.name}) there; "
+        "make the folder and its files writable by this user, or use another folder (--data)"
+    )
+
+
 def _acquire_lock(path: Path) -> int:
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
+    except OSError as exc:
+        if _read_only(path.with_suffix("")) or exc.errno in (errno.EROFS, errno.EACCES, errno.EPERM):
+            raise StoreError(_read_only_message(path.with_suffix(""))) from None
+        raise StoreError(f"cannot create the lock file {path}: {exc.strerror}") from None
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:

@@ -12,8 +12,10 @@ sample, about 6x smaller and much faster to write than JSON text).
 from __future__ import annotations
 
 import json
+import sqlite3
+import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -140,6 +142,58 @@ class SweepRepository:
 
     def __init__(self, db: Database):
         self._db = db
+        # storage faults of this process's sweeps: what the API reports even when the disk took no record of it
+        self._faults: dict[str, str] = {}
+        self._unstored: dict[str, SweepRecord] = {}  # sweeps the database never took (see remember_unstored)
+        self._faults_lock = threading.Lock()
+
+    def mark_fault(self, sweep_id: str, message: str) -> bool:
+        """A write of a running sweep failed: the sweep is ``failed`` with ``message``, from now on.
+
+        Kept in memory first, so that :meth:`get` and :meth:`list` (the API
+        and the CSV) report it even when the database cannot take the update
+        (a full disk); then written if it can be. Never raises.
+
+        Returns
+        -------
+        bool
+            True if the database holds the mark too.
+        """
+        with self._faults_lock:
+            self._faults[sweep_id] = message
+        try:
+            with self._db.transaction() as conn:
+                conn.execute(
+                    "UPDATE sweeps SET state = 'failed', message = ? WHERE sweep_id = ? AND state = 'running'",
+                    (message, sweep_id),
+                )
+        except (sqlite3.Error, StoreError):
+            return False
+        return True
+
+    def remember_unstored(
+        self, sweep_id: str, params: dict, design_id: str | None, model_desc: object, message: str
+    ) -> None:
+        """A sweep runs that the database could not register (a full disk): serve it as ``failed``, from memory.
+
+        :meth:`get`, :meth:`list` and :meth:`read_columns` (no samples) then
+        answer for it until the service stops, so that the API and the CSV
+        say what happened instead of "no such sweep". Calling it again
+        updates the message (e.g. with the loop's verdict).
+        """
+        rec = SweepRecord(sweep_id, "failed", dict(params), design_id, model_desc, time.time(), None, message, {}, 0, 0)
+        with self._faults_lock:
+            if (old := self._unstored.get(sweep_id)) is not None:
+                rec = replace(old, message=message, finished_at=time.time())
+            self._unstored[sweep_id] = rec
+            self._faults[sweep_id] = message
+
+    def _overlay(self, rec: SweepRecord) -> SweepRecord:
+        with self._faults_lock:
+            fault = self._faults.get(rec.sweep_id)
+        if fault is None or rec.state != "running":
+            return rec
+        return replace(rec, state="failed", message=fault, summary={**rec.summary, "storage_fault": fault})
 
     def create(self, sweep_id: str, params: dict | BaseModel, design_id: str | None, model_desc: object) -> SweepRecord:
         """Register a sweep that starts recording now (state ``running``).
@@ -208,7 +262,10 @@ class SweepRepository:
             row = conn.execute("SELECT state FROM sweeps WHERE sweep_id = ?", (sweep_id,)).fetchone()
             if row is None:
                 raise UnknownIdError(f"no sweep with id {sweep_id!r}")
-            if row["state"] != "running":
+            with self._faults_lock:
+                faulted = sweep_id in self._faults
+            # a sweep failed by a storage fault still gets its verdict and summary (its state stays failed)
+            if row["state"] != "running" and not (faulted and row["state"] == "failed"):
                 raise StoreError(f"sweep {sweep_id} is already {row['state']}")
             conn.execute(
                 "UPDATE sweeps SET state = ?, message = ?, summary = ?, finished_at = ? WHERE sweep_id = ?",
@@ -219,38 +276,78 @@ class SweepRepository:
     def get(self, sweep_id: str) -> SweepRecord:
         rows = self._db.query(f"SELECT {_COLUMNS} FROM sweeps WHERE sweep_id = ?", (sweep_id,))
         if not rows:
+            with self._faults_lock:
+                if (unstored := self._unstored.get(sweep_id)) is not None:
+                    return unstored
             raise UnknownIdError(f"no sweep with id {sweep_id!r}")
-        return _record(rows[0])
+        return self._overlay(_record(rows[0]))
 
     def list(self, limit: int = 100) -> list[SweepRecord]:
         """The most recent sweeps first."""
         rows = self._db.query(f"SELECT {_COLUMNS} FROM sweeps ORDER BY created_at DESC, sweep_id LIMIT ?", (limit,))
-        return [_record(r) for r in rows]
+        with self._faults_lock:
+            unstored = list(self._unstored.values())
+        records = [self._overlay(_record(r)) for r in rows] + unstored
+        records.sort(key=lambda r: (-r.created_at, r.sweep_id))
+        return records[:limit]
 
-    def read_columns(self, sweep_id: str) -> dict[str, np.ndarray]:
+    def read_columns(
+        self, sweep_id: str, names: tuple[str, ...] | None = None, stop: int | None = None
+    ) -> dict[str, np.ndarray]:
         """Every recorded sample of a sweep, column by column, in block order.
 
         A sweep with no block yet gives empty columns. Works in any state, so
-        the blocks of an interrupted sweep stay readable.
+        the blocks of an interrupted sweep stay readable. ``names``: only
+        these columns (default all); ``stop``: only the blocks before this
+        index (default all).
         """
         self.get(sweep_id)  # an unknown id is an error, not an empty sweep
-        blocks = self._db.query(
-            "SELECT n_samples, data FROM sweep_blocks WHERE sweep_id = ? ORDER BY block_index", (sweep_id,)
-        )
-        decoded = [decode_block(r["n_samples"], r["data"]) for r in blocks]
+        names = tuple(BLOCK_DTYPES) if names is None else names
+        parts: dict[str, list[np.ndarray]] = {name: [] for name in names}
+        for block in self.iter_blocks(sweep_id, stop=stop):  # one block decoded at a time: only `names` are kept
+            for name in names:
+                parts[name].append(block[name])
         return {
-            name: np.concatenate([d[name] for d in decoded])
-            if decoded
-            else np.zeros(0, np.int64 if dtype.kind == "i" else np.float64)
-            for name, dtype in BLOCK_DTYPES.items()
+            name: np.concatenate(parts[name])
+            if parts[name]
+            else np.zeros(0, np.int64 if BLOCK_DTYPES[name].kind == "i" else np.float64)
+            for name in names
         }
+
+    def block_count(self, sweep_id: str) -> int:
+        """Blocks stored so far (raises UnknownIdError for an unknown sweep)."""
+        self.get(sweep_id)
+        rows = self._db.query("SELECT COUNT(*) AS n FROM sweep_blocks WHERE sweep_id = ?", (sweep_id,))
+        return int(rows[0]["n"])
+
+    def iter_blocks(self, sweep_id: str, start: int = 0, stop: int | None = None, batch: int = 16):
+        """The decoded blocks ``start`` .. ``stop - 1`` (default: to the last), in order.
+
+        Reads ``batch`` blocks per query, each query complete before its
+        blocks are yielded: the generator may be resumed on another thread
+        (a streamed response) and never holds more than one batch.
+        """
+        index = start
+        while stop is None or index < stop:
+            hi = index + batch if stop is None else min(index + batch, stop)
+            rows = self._db.query(
+                "SELECT n_samples, data FROM sweep_blocks WHERE sweep_id = ? AND block_index >= ? "
+                "AND block_index < ? ORDER BY block_index",
+                (sweep_id, index, hi),
+            )
+            for r in rows:
+                yield decode_block(r["n_samples"], r["data"])
+            if len(rows) < hi - index:
+                return  # no more blocks
+            index = hi
 
     def interrupt_running(self) -> int:
         """Mark sweeps a previous process left ``running`` as ``interrupted``; returns how many."""
         with self._db.transaction() as conn:
             return conn.execute(
                 "UPDATE sweeps SET state = 'interrupted', finished_at = ?, "
-                "message = 'interrupted by a service restart; the blocks recorded before it are kept' "
+                "message = 'interrupted by a service restart; the blocks recorded before it are kept'"
+                " || CASE WHEN message != '' THEN '; ' || message ELSE '' END "
                 "WHERE state = 'running'",
                 (time.time(),),
             ).rowcount

@@ -30,7 +30,7 @@ def add_retract_button(tab: Tab) -> viser.GuiButtonHandle:
     )
 
     async def retract() -> None:
-        await tab.backend.retract(tab.name, reason=f"operator ({tab.name})")
+        await tab.backend.retract(tab.session, reason=f"operator ({tab.name})")
         tab.notify("Retract sent", "The loop withdraws the tip.", color="blue", auto_close_s=4.0)
 
     button.on_click(lambda _: tab.urgent("Retract", retract))
@@ -89,7 +89,7 @@ class LandControl:
         self._button.on_click(lambda _: tab.control("Land tip", self._land))
 
     async def _land(self) -> None:
-        await self._tab.backend.land(self._tab.name, "protocol-iii")
+        await self._tab.backend.land(self._tab.session, "protocol-iii")
         self._tab.notify("Landing started", "Approaching the sample (Protocol III).", color="blue", auto_close_s=4.0)
 
     def refresh(self) -> None:
@@ -168,7 +168,7 @@ class SelectorControl:
 
     async def _move(self, position: str) -> None:
         try:
-            info = await self._tab.backend.set_selector(self._tab.name, position)
+            info = await self._tab.backend.set_selector(self._tab.session, position)
         finally:
             self._pending = False
         if info is not None:
@@ -223,7 +223,7 @@ class SetpointControl:
         self._tab.control("Setpoint", lambda: self._send(value))
 
     async def _send(self, value: float) -> None:
-        accepted = await self._tab.backend.set_force_setpoint(self._tab.name, value)
+        accepted = await self._tab.backend.set_force_setpoint(self._tab.session, value)
         self._tab.model.set_force_setpoint(accepted)
         self._tab.notify("Setpoint accepted", f"The loop holds Delta-f = {d.hz(accepted)}.", "green", 4.0)
         self.refresh()

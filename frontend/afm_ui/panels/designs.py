@@ -84,7 +84,7 @@ class DesignsPanel:
         self._tab.control("Synthesise", lambda: self._start_job(spec=spec))
 
     async def _start_job(self, *, preset: str | None = None, spec: dict | None = None) -> None:
-        job_id = await self._tab.backend.submit_design(self._tab.name, preset=preset, spec=spec)
+        job_id = await self._tab.backend.submit_design(self._tab.session, preset=preset, spec=spec)
         self._following = job_id
         self._tab.background("Design job", lambda: self._follow(job_id))
 
@@ -180,7 +180,7 @@ class DesignsPanel:
         cancel.on_click(lambda _: decide(False))
 
     async def _send_load(self, design_id: str) -> None:
-        await self._tab.backend.load_design(self._tab.name, design_id)
+        await self._tab.backend.load_design(self._tab.session, design_id)
         self._tab.notify("Design loaded", f"The live loop now runs design {design_id}.", "green", 5.0)
 
     # --- showing a design ---

@@ -27,12 +27,12 @@ class StatusPanel:
         self._release.on_click(lambda _: tab.control("Release control", self._release_control))
 
     async def _take_control(self) -> None:
-        info = await self._tab.backend.take_control(self._tab.name)
+        info = await self._tab.backend.take_control(self._tab.session)
         self._tab.model.set_lease_holder(info.holder)
         self.refresh()
 
     async def _release_control(self) -> None:
-        info = await self._tab.backend.release_control(self._tab.name)
+        info = await self._tab.backend.release_control(self._tab.session)
         self._tab.model.set_lease_holder(info.holder)
         self.refresh()
 
@@ -40,7 +40,7 @@ class StatusPanel:
         model, tab = self._tab.model, self._tab
         self._link.content = link_html(model.connection.connected, model.connection, tab.backend.base_url)
         self._loop.content = loop_html(model.state)
-        self._lease.content = lease_html(model.lease_holder, tab.name, tab.backend.has_token)
+        self._lease.content = lease_html(model.lease_holder, tab.name, tab.session.logged_in)
         can = tab.availability()
         self._take.disabled = not can.take
         self._release.disabled = not can.release
@@ -85,14 +85,14 @@ def loop_html(state) -> str:
     return f'<div style="display:flex;gap:8px;flex-wrap:wrap;align-items:center">{" ".join(parts)}</div>{tail}'
 
 
-def lease_html(holder: str | None, me: str, has_token: bool) -> str:
+def lease_html(holder: str | None, me: str, logged_in: bool) -> str:
     you = f"<small>(this tab is {html.escape(me)})</small>"
     if holder == me:
         text, colour = "You hold control.", d.GREEN
     elif holder is not None:
         text, colour = f"Watching: control is held by {html.escape(holder)}.", d.ORANGE
-    elif not has_token:
-        text, colour = "Watching only: this UI has no operator token.", d.GREY
+    elif not logged_in:
+        text, colour = "Nobody holds control. Watching: log in with the operator token to operate.", d.GREY
     else:
         text, colour = "Nobody holds control.", d.GREY
     holder_attr = html.escape(holder or "")

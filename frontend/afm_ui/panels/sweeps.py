@@ -108,7 +108,7 @@ class SweepsPanel:
         self._tab.control("Start sweep", lambda: self._start_sweep(req))
 
     async def _start_sweep(self, req: SweepRequest) -> None:
-        sweep_id = await self._tab.backend.start_sweep(self._tab.name, req)
+        sweep_id = await self._tab.backend.start_sweep(self._tab.session, req)
         self._showing_recorded = None
         self._tab.notify("Sweep started", f"{sweep_id}: {req.cycles} cycle(s) at {req.omega_rad_s:g} rad/s.", "teal", 4)
 

@@ -15,6 +15,7 @@ from .design_doc import (
 )
 from .design_spec import (
     SPEC_FORMAT,
+    ActuatorName,
     CompensatorSpec,
     ComplexPole,
     ConstraintBlock,
@@ -37,6 +38,7 @@ from .loop import (
     LoadDesignRequest,
     LoopState,
     RetractRequest,
+    RetractResponse,
     SafetyLimits,
     SelectorRequest,
     StateMsg,
@@ -46,6 +48,7 @@ from .loop import (
     TelemetryHello,
 )
 from .service import (
+    ACTUATOR_FILE_REFUSED,
     SWEEP_CSV_COLUMNS,
     SWEEP_RECORDED_COLUMNS,
     DesignRequest,
@@ -56,7 +59,10 @@ from .service import (
     HealthResponse,
     JobCreated,
     JobResponse,
+    LeaseGrant,
     LeaseInfo,
+    PresetName,
+    ServiceDesignSpec,
     SweepCreated,
     SweepRequest,
     SweepSummary,
@@ -65,11 +71,13 @@ from .service import (
 )
 
 __all__ = [
+    "ACTUATOR_FILE_REFUSED",
     "CONTROLLER_CODES",
     "DESIGN_FORMAT",
     "SPEC_FORMAT",
     "SWEEP_CSV_COLUMNS",
     "SWEEP_RECORDED_COLUMNS",
+    "ActuatorName",
     "AnalysisSummaryDoc",
     "AssignmentDoc",
     "CompensatorDoc",
@@ -98,6 +106,7 @@ __all__ = [
     "JobCreated",
     "JobResponse",
     "LandRequest",
+    "LeaseGrant",
     "LeaseInfo",
     "LoadDesignRequest",
     "LoopState",
@@ -105,10 +114,13 @@ __all__ = [
     "ModelRef",
     "PerformanceSpec",
     "PoleSearch",
+    "PresetName",
     "RetractRequest",
+    "RetractResponse",
     "SafetyLimits",
     "SearchSpec",
     "SelectorRequest",
+    "ServiceDesignSpec",
     "StateMsg",
     "SweepCreated",
     "SweepRequest",

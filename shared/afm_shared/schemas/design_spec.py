@@ -25,6 +25,17 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 SPEC_FORMAT = "afm-design-spec/1"
 
+#: the actuator models the service ships and designs on by name (``afm/data/actuators/<name>.json``)
+ActuatorName = Literal["slc1720"]
+
+#: bounds of the search budget a spec may ask for. The paper preset uses popsize 12 (the default), maxiter 80
+#: and 4000 analysis samples; these allow about 4x its population, 2.5x its generations and 5x its analysis
+#: resolution, so that one spec cannot ask for hours of work (a job also has a wall-time limit in the service)
+MAX_POPSIZE = 50
+MAX_MAXITER = 200
+MAX_ITERATIONS = 10
+MAX_ANALYSIS_STEPS = 20000
+
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -181,8 +192,8 @@ class SearchSpec(_Strict):
     """Settings of the seeded global search of free poles (differential evolution)."""
 
     seed: int = Field(default=1, ge=0)
-    popsize: int = Field(default=12, ge=4, le=100)
-    maxiter: int = Field(default=40, ge=1, le=1000)
+    popsize: int = Field(default=12, ge=4, le=MAX_POPSIZE, description="population per free parameter")
+    maxiter: int = Field(default=40, ge=1, le=MAX_MAXITER, description="generations of the search")
     target_score: float = Field(
         default=0.92,
         gt=0,
@@ -198,7 +209,7 @@ class ControllerSpec(_Strict):
     specs: PerformanceSpec
     nominal: ModelRef
     blocks: list[ConstraintBlock] = Field(min_length=1)
-    max_iterations: int = Field(default=3, ge=1, le=10)
+    max_iterations: int = Field(default=3, ge=1, le=MAX_ITERATIONS)
     max_order: int = Field(default=5, ge=1, le=20)
     stability_margin: float = Field(
         default=0.1,
@@ -315,7 +326,18 @@ class DesignSpec(_Strict):
     format: Literal["afm-design-spec/1"] = SPEC_FORMAT
     name: str = Field(default="custom", min_length=1, max_length=100)
     actuator_file: str | None = Field(
-        default=None, description="model file (afm-actuator/1); default: the bundled SLC-1720 reconstruction"
+        default=None,
+        max_length=4096,
+        description="command line only (`afm design --spec FILE`): path of a model file (afm-actuator/1), "
+        "relative to the spec file. Give at most one of actuator_file, actuator_name and actuator_model; "
+        "none: the bundled SLC-1720 reconstruction",
+    )
+    actuator_name: ActuatorName | None = Field(
+        default=None, description="a model the tool ships, by name (slc1720: the SLC-1720 reconstruction)"
+    )
+    actuator_model: dict | None = Field(
+        default=None,
+        description="the actuator model inline: the JSON object of an afm-actuator/1 file, validated as a file is",
     )
     c1: ControllerSpec
     c2: ControllerSpec
@@ -323,4 +345,13 @@ class DesignSpec(_Strict):
     force_pid: ForcePIDSpec = ForcePIDSpec()
     hinf: HinfSpec = HinfSpec()
     implementation: ImplementationSpec = ImplementationSpec()
-    analysis_steps: int = Field(default=4000, ge=200, le=100000, description="samples of each step analysis")
+    analysis_steps: int = Field(
+        default=4000, ge=200, le=MAX_ANALYSIS_STEPS, description="samples of each step analysis"
+    )
+
+    @model_validator(mode="after")
+    def _one_actuator(self) -> DesignSpec:
+        given = [n for n in ("actuator_file", "actuator_name", "actuator_model") if getattr(self, n) is not None]
+        if len(given) > 1:
+            raise ValueError(f"give at most one of actuator_file, actuator_name and actuator_model, got {given}")
+        return self

@@ -45,10 +45,25 @@ class SelectorRequest(_Msg):
     position: SelectorPosition
 
 
-class ForceSetpointRequest(_Msg):
-    """Delta-f setpoint of the force controller, Hz (negative: attractive region)."""
+#: the safe setpoint range of the shipped probe (``data/probe/akiyama.json``): from 0.8 x its crash limit
+#: (-1.0 Hz) to its detection level (-0.1 Hz), the range the targets enforce (``GET /api/loop`` ->
+#: limits.setpoint_min_hz/max_hz; a test keeps these equal to the shipped probe's)
+SETPOINT_MIN_HZ = -0.8
+SETPOINT_MAX_HZ = -0.1
 
-    delta_f_hz: float = Field(ge=-5.0, le=5.0)
+
+class ForceSetpointRequest(_Msg):
+    """Delta-f setpoint of the force controller, Hz (negative: attractive region).
+
+    The schema bounds are the shipped probe's safe range; a loop running
+    another probe checks its own limits too (422 outside them).
+    """
+
+    delta_f_hz: float = Field(
+        ge=SETPOINT_MIN_HZ,
+        le=SETPOINT_MAX_HZ,
+        description="between the crash limit (with a 20 % margin) and the detection level of the probe, Hz",
+    )
 
     @field_validator("delta_f_hz")
     @classmethod
@@ -67,7 +82,26 @@ class LandRequest(_Msg):
 
 
 class RetractRequest(_Msg):
+    """What a client should send with a retract: nothing at all is fine too.
+
+    The service never refuses a retract for its body: a reason that is not a
+    string, longer than 200 characters or null, extra fields or a body that
+    is no JSON are sanitised, and the response's ``warnings`` say how.
+    """
+
     reason: str = Field(default="operator", max_length=200)
+
+
+class RetractResponse(_Msg):
+    """``POST /api/loop/retract``: what happened to the tip and to the audit record."""
+
+    accepted: bool = Field(description="always true: the retract is never refused")
+    origin: str = Field(description="client name (sanitised) @ address, as logged")
+    delivered: bool = Field(description="the target took the retract; false: offline, its link watchdog retracts")
+    audit: Literal["written", "pending", "failed"] = Field(
+        description="the audit record: on disk, still queued behind a slow disk, or not written (see warnings)"
+    )
+    warnings: list[str] = Field(default=[], description="what was sanitised or went wrong; the retract ran anyway")
 
 
 class SwitchInfo(_Msg):
@@ -138,6 +172,7 @@ class EventMsg(_Msg):
         "target_online",
         "selector",
         "setpoint",
+        "storage_fault",
     ]
     time_s: float = Field(description="loop time of the event (s)")
     wall_time: float = Field(description="unix time when the service saw it")

@@ -5,9 +5,18 @@ from __future__ import annotations
 import math
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from .design_spec import DesignSpec
+
+#: the bundled design presets (``afm/data/presets/<name>.json``; a test keeps the two lists equal)
+PresetName = Literal["paper"]
+
+#: why the service refuses ``actuator_file`` (it reads no file a client names)
+ACTUATOR_FILE_REFUSED = (
+    "the service reads no files named by clients: send the actuator model inline as actuator_model "
+    "(the JSON object of an afm-actuator/1 file) or name a model the service ships with actuator_name (slc1720)"
+)
 
 JobStateName = Literal["queued", "running", "done", "failed", "cancelled"]
 SweepStateName = Literal["running", "done", "failed", "interrupted"]
@@ -44,11 +53,26 @@ class HealthResponse(_Msg):
     uptime_s: float
 
 
+class ServiceDesignSpec(DesignSpec):
+    """A design spec as the service takes it: the actuator model inline or by name, never a file path."""
+
+    actuator_file: None = Field(
+        default=None, description="not accepted by the service: " + ACTUATOR_FILE_REFUSED.split(": ", 1)[1]
+    )
+
+    @field_validator("actuator_file", mode="before")
+    @classmethod
+    def _no_path(cls, v: object) -> None:
+        if v is not None:
+            raise ValueError(ACTUATOR_FILE_REFUSED)
+        return None
+
+
 class DesignRequest(_Msg):
     """``POST /api/designs``: a bundled preset by name, or a full spec."""
 
-    preset: str | None = Field(default=None, min_length=1, max_length=64)
-    spec: DesignSpec | None = None
+    preset: PresetName | None = Field(default=None, description="a bundled spec by name")
+    spec: ServiceDesignSpec | None = None
 
     @model_validator(mode="after")
     def _one(self) -> DesignRequest:
@@ -188,6 +212,12 @@ class LeaseInfo(_Msg):
     expires_at: float | None = Field(default=None, description="unix time at which the lease lapses")
     expires_in_s: float | None = Field(default=None, description="seconds left on the lease")
     duration_s: float = Field(description="lease length granted by each control request")
+
+
+class LeaseGrant(LeaseInfo):
+    """``POST /api/lease``: the lease, and the secret id its holder sends as ``X-AFM-Lease``."""
+
+    lease_id: str = Field(description="send it as the X-AFM-Lease header of the next control requests; keep it secret")
 
 
 class EventEntry(_Msg):

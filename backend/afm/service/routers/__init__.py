@@ -13,6 +13,12 @@ The same check answers 422 (``json_invalid``) to a body that is no JSON text
 at all (bytes that are not UTF-8/16/32) or is nested too deeply to parse:
 FastAPI turns those into a bare, undocumented 400 "There was an error
 parsing the body" that says nothing about what is wrong.
+
+On a control route the operator token is checked before a byte of the
+body is read (a stranger's request costs no parsing), and a body larger
+than :data:`PARSE_ON_LOOP_BYTES` is parsed on a worker thread, so that
+parsing never holds the event loop that answers the retract. (The size of
+every body is bounded before routing, :mod:`afm.service.boundary`.)
 """
 
 from __future__ import annotations
@@ -23,10 +29,16 @@ from collections.abc import Callable, Coroutine
 from typing import Any
 
 from fastapi import APIRouter, Request, Response
+from fastapi.dependencies.models import Dependant
 from fastapi.exceptions import RequestValidationError
 from fastapi.routing import APIRoute
+from starlette.concurrency import run_in_threadpool
 
+from afm.service.deps import check_token, require_token
 from afm_shared.schemas import ErrorResponse, ValidationErrorResponse
+
+#: bodies up to this size are parsed on the event loop (well under a millisecond); larger ones on a thread
+PARSE_ON_LOOP_BYTES = 64 * 1024
 
 
 class _NonFinite:
@@ -77,12 +89,19 @@ class FiniteJSONRoute(APIRoute):
 
     def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
         handler = super().get_route_handler()
+        needs_token = _depends_on(self.dependant, require_token)
+        takes_body = self.body_field is not None  # a route without a body parameter never reads one (retract)
 
         async def checked(request: Request) -> Response:
-            if "json" in request.headers.get("content-type", ""):
+            if needs_token:
+                check_token(request)  # before the body: a stranger's request is not even read
+            if takes_body and "json" in request.headers.get("content-type", ""):
                 body = await request.body()  # cached for the handler
                 try:
-                    found = _first_non_finite(_parse(body))
+                    doc = _parse(body) if len(body) <= PARSE_ON_LOOP_BYTES else await run_in_threadpool(_parse, body)
+                    found = _first_non_finite(doc)
+                    if found is None:
+                        request._json = doc  # Starlette's cache of request.json(): FastAPI does not parse it again
                 except UnicodeDecodeError as exc:
                     raise _not_json(exc.start, f"not {exc.encoding} text at byte {exc.start}") from None
                 except RecursionError:
@@ -103,6 +122,16 @@ class FiniteJSONRoute(APIRoute):
             return await handler(request)
 
         return checked
+
+
+def _depends_on(dependant: Dependant, call: Callable) -> bool:
+    stack = [dependant]
+    while stack:
+        d = stack.pop()
+        if d.call is call:
+            return True
+        stack.extend(d.dependencies)
+    return False
 
 
 def _not_json(pos: int, reason: str) -> RequestValidationError:

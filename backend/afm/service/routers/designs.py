@@ -4,16 +4,29 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import Path, Response
+from fastapi import HTTPException, Path, Response
 from fastapi.exceptions import RequestValidationError
 
 from afm.design import load_preset
-from afm.design.build import resolve_model
+from afm.design.build import resolve_model, spec_actuator
 from afm.errors import ModelFileError, SpecError
-from afm.model import load_actuator
-from afm.service.deps import JobsDep, OperatorDep, StoreDep
+from afm.service.deps import JobsDep, OperatorDep, SettingsDep, StoreDep
+from afm.service.jobs import QueueFull
+from afm.service.methods import link_to
 from afm.service.routers import CONTROL_ERRORS, NOT_FOUND, api_router
-from afm_shared.schemas import DesignDocument, DesignRequest, DesignSpec, DesignSummary, JobCreated, ModelRef
+from afm_shared.schemas import (
+    ACTUATOR_FILE_REFUSED,
+    DesignDocument,
+    DesignRequest,
+    DesignSpec,
+    DesignSummary,
+    ErrorResponse,
+    JobCreated,
+    ModelRef,
+)
+
+#: seconds a client refused for a full queue is told to wait (a small design takes a few seconds)
+RETRY_AFTER_S = 10
 
 router = api_router(prefix="/api/designs", tags=["designs"])
 
@@ -42,13 +55,34 @@ def get_design(design_id: DesignId, store: StoreDep) -> Response:
     summary="Start a design job",
     description=(
         "Validates the preset name or spec, then queues the synthesis; poll `GET /api/jobs/{job_id}`. "
-        "When the job is done its `result_id` is the new design's id."
+        "When the job is done its `result_id` is the new design's id. The actuator model comes inline "
+        "(`spec.actuator_model`) or by name (`spec.actuator_name`): the service reads no file a client names. "
+        "A client may have a few jobs queued or running (setting `max_jobs_per_client`, default 4): 429 beyond; "
+        "a job running longer than the setting `job_time_limit_s` (default 600 s) is stopped and fails."
     ),
-    responses=CONTROL_ERRORS,
+    responses={
+        **CONTROL_ERRORS,
+        202: {
+            "links": {
+                "GetJob": link_to("get_job_api_jobs__job_id__get", "job_id", "follow the job"),
+                "CancelJob": link_to("cancel_job_api_jobs__job_id__delete", "job_id", "cancel the job"),
+            }
+        },
+        429: {
+            "model": ErrorResponse,
+            "description": "this client already has as many jobs queued or running as it may have",
+            "headers": {"Retry-After": {"schema": {"type": "integer"}, "description": "seconds to wait"}},
+        },
+    },
 )
-def create_design(body: DesignRequest, operator: OperatorDep, jobs: JobsDep, response: Response) -> JobCreated:
+def create_design(
+    body: DesignRequest, operator: OperatorDep, jobs: JobsDep, settings: SettingsDep, response: Response
+) -> JobCreated:
     spec = _spec_of(body)
-    job = jobs.submit(spec, origin=operator.client)
+    try:
+        job = jobs.submit(spec, origin=operator.client, max_active=settings.max_jobs_per_client)
+    except QueueFull as exc:
+        raise HTTPException(429, str(exc), headers={"Retry-After": str(RETRY_AFTER_S)}) from None
     response.headers["Location"] = f"/api/jobs/{job.job_id}"
     return JobCreated(job_id=job.job_id)
 
@@ -65,12 +99,15 @@ def _spec_of(body: DesignRequest) -> DesignSpec:
         except SpecError as exc:
             raise _invalid(("body", "preset"), str(exc)) from None
     spec = body.spec
-    # the model points are checked here: they are cheap to build and a wrong one
-    # (an actuator the model file does not have) would only fail in the worker
+    if spec.actuator_file is not None:  # the schema refuses it already; never let a path reach the file system
+        raise _invalid(("body", "spec", "actuator_file"), ACTUATOR_FILE_REFUSED)
+    # the model and its points are checked here: they are cheap to build and a wrong one
+    # (an actuator the model does not have) would only fail in the worker
+    where = "actuator_model" if spec.actuator_model is not None else "actuator_name"
     try:
-        params = load_actuator(spec.actuator_file)
+        params = spec_actuator(spec)
     except ModelFileError as exc:
-        raise _invalid(("body", "spec", "actuator_file"), str(exc)) from None
+        raise _invalid(("body", "spec", where), str(exc).removeprefix("actuator_model: ")) from None
     for name in ("c1", "c2"):
         cspec = getattr(spec, name)
         refs = [(("nominal",), cspec.nominal)]

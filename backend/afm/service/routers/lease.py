@@ -6,10 +6,10 @@ from typing import Annotated
 
 from fastapi import Depends, HTTPException
 
-from afm.service.deps import ClientDep, LeaseDep, OperatorDep, StoreDep, require_token
+from afm.service.deps import AuditDep, ClientDep, LeaseDep, LeaseIdDep, OperatorDep, require_token
 from afm.service.routers import CONTROL_ERRORS, api_router
 from afm.service.security import LeaseConflict
-from afm_shared.schemas import LeaseInfo
+from afm_shared.schemas import LeaseGrant, LeaseInfo
 
 router = api_router(prefix="/api/lease", tags=["lease"])
 
@@ -22,26 +22,32 @@ async def get_lease(lease: LeaseDep) -> LeaseInfo:
 @router.post(
     "",
     summary="Acquire or renew operator control",
-    description="Grants control to this `X-AFM-Client` for `duration_s`; every control request renews it too.",
+    description="Grants control to this `X-AFM-Client` for `duration_s` and returns the lease id; "
+    "every control request that sends it back as `X-AFM-Lease` renews the lease too.",
     responses=CONTROL_ERRORS,
 )
-async def acquire_lease(operator: OperatorDep) -> LeaseInfo:
-    return operator.lease
+async def acquire_lease(operator: OperatorDep) -> LeaseGrant:
+    return LeaseGrant(**operator.lease.model_dump(), lease_id=operator.lease_id)
 
 
 @router.delete(
     "",
     summary="Release operator control",
-    description="Only the holder can release it; releasing a lease nobody holds succeeds.",
+    description="Only the holder, with its lease id (`X-AFM-Lease`), can release it; "
+    "releasing a lease nobody holds succeeds.",
     responses=CONTROL_ERRORS,
 )
 def release_lease(
-    _: Annotated[None, Depends(require_token)], client: ClientDep, lease: LeaseDep, store: StoreDep
+    _: Annotated[None, Depends(require_token)],
+    client: ClientDep,
+    given_lease_id: LeaseIdDep,
+    lease: LeaseDep,
+    audit: AuditDep,
 ) -> LeaseInfo:
     try:
-        info, released = lease.release(client)
+        info, released = lease.release(client, given_lease_id)
     except LeaseConflict as exc:
         raise HTTPException(409, str(exc)) from None
     if released:
-        store.log_event("lease_released", f"operator control released by {client!r}", origin=client)
+        audit("lease_released", f"operator control released by {client!r}", origin=client)
     return info

@@ -8,13 +8,21 @@ any client, with or without the token, and logged with its origin.
 
 from __future__ import annotations
 
+import asyncio
 import json
 from typing import Annotated
 
 from fastapi import Body, HTTPException, Request
 
 from afm.design import parse_design
-from afm.service.deps import ClientDep, OperatorDep, StoreDep, TargetDep
+from afm.service.deps import AuditDep, OperatorDep, StoreDep, TargetDep
+from afm.service.retract import (
+    RETRACT_BODY_SCHEMA,
+    confirmed,
+    read_retract_reason,
+    sanitise_client_name,
+    write_audit,
+)
 from afm.service.routers import CONTROL_ERRORS, NOT_FOUND, api_router
 from afm.targets.base import CommandRefused
 from afm_shared.schemas import (
@@ -22,7 +30,7 @@ from afm_shared.schemas import (
     LandRequest,
     LoadDesignRequest,
     LoopState,
-    RetractRequest,
+    RetractResponse,
     SelectorRequest,
     SwitchInfo,
 )
@@ -53,41 +61,68 @@ async def get_loop(request: Request, target: TargetDep) -> LoopState:
     responses=CONTROL_ERRORS,
 )
 def land(
-    operator: OperatorDep, target: TargetDep, store: StoreDep, body: Annotated[LandRequest | None, Body()] = None
+    operator: OperatorDep, target: TargetDep, audit: AuditDep, body: Annotated[LandRequest | None, Body()] = None
 ) -> dict:
     req = body or LandRequest()
     try:
         target.land(req.protocol)
     except CommandRefused as exc:
         raise _refused(exc) from None
-    store.log_event("land", f"landing ({req.protocol}) started", origin=operator.client)
+    audit("land", f"landing ({req.protocol}) started", origin=operator.client)
     return {"accepted": True, "protocol": req.protocol}
 
 
 @router.post(
     "/retract",
     summary="Retract the tip (safety stop)",
-    description="Always accepted, even mid-protocol, and from any client: no token needed. Logged with its origin.",
+    description="Always executed, even mid-protocol, from any client, whatever the request: no token, no lease, "
+    "any body (the `reason` field is read if present; anything unusable is sanitised and reported in `warnings`). "
+    "Logged with its origin; `audit` says whether the record reached the disk.",
+    openapi_extra={
+        "requestBody": {
+            "required": False,
+            "content": {"application/json": {"schema": RETRACT_BODY_SCHEMA}},
+        },
+        "parameters": [
+            {
+                "name": "X-AFM-Client",
+                "in": "header",
+                "required": False,
+                "schema": {"type": "string"},
+                "description": "client name for the audit log; any value (sanitised to the usual name rules)",
+            }
+        ],
+    },
 )
-def retract(
-    request: Request, client: ClientDep, store: StoreDep, body: Annotated[RetractRequest | None, Body()] = None
-) -> dict:
+async def retract(request: Request) -> RetractResponse:
+    # On the event loop, no dependency, no body parsing before the command: nothing a request carries
+    # can delay or refuse it. The command goes through the app's own safety executor (never the shared
+    # thread pool, which a flood of slow requests can exhaust).
+    warnings: list[str] = []
+    client, note = sanitise_client_name(request.headers.get("x-afm-client"))
+    if note:
+        warnings.append(note)
     origin = f"{client}@{request.client.host if request.client else '?'}"
-    reason = (body or RetractRequest()).reason
     target = request.app.state.target
     if target is None:
         raise HTTPException(503, "this service runs without a live loop")
     delivered = target.online
-    if delivered:
-        target.retract(origin)
-    # an unreachable target retracts by itself (its link watchdog); the request is still logged
-    store.log_event(
+    command = request.app.state.safety.submit(target.retract, origin) if delivered else None
+    reason, notes = await read_retract_reason(request)
+    warnings += notes
+    # an unreachable target retracts by itself (its link watchdog); the request is still logged.
+    # The audit record and the target's confirmation are awaited together: the answer waits for the slower.
+    record = write_audit(
+        request.app.state.events,
         "retract",
         f"retract requested: {reason}" + ("" if delivered else " (target offline)"),
-        origin=origin,
-        detail={"reason": reason, "delivered": delivered},
+        origin,
+        {"reason": reason, "delivered": delivered, "warnings": list(warnings)},
     )
-    return {"accepted": True, "origin": origin, "delivered": delivered}
+    (audit, note), failure = await asyncio.gather(record, confirmed(command))
+    warnings += [n for n in (note, failure) if n]
+    delivered = delivered and failure is None
+    return RetractResponse(accepted=True, origin=origin, delivered=delivered, audit=audit, warnings=warnings)
 
 
 @router.post(
@@ -96,19 +131,20 @@ def retract(
     description="'controller2' or 'force' (force control); bumpless. Refused unless the tip is landed.",
     responses=CONTROL_ERRORS,
 )
-def selector(body: SelectorRequest, operator: OperatorDep, target: TargetDep, store: StoreDep) -> SwitchInfo | None:
+def selector(body: SelectorRequest, operator: OperatorDep, target: TargetDep, audit: AuditDep) -> SwitchInfo | None:
     try:
         info = target.set_selector(body.position)
     except CommandRefused as exc:
         raise _refused(exc) from None
-    store.log_event("selector", f"selector on {body.position}", origin=operator.client)
+    audit("selector", f"selector on {body.position}", origin=operator.client)
     return info
 
 
 @router.post(
     "/force-setpoint",
     summary="Set the force-control setpoint (Delta-f, Hz)",
-    description="Bounded by the loop's limits (`GET /api/loop` -> limits.setpoint_min_hz/max_hz): 422 outside.",
+    description="Bounded by the shipped probe's safe range (the schema's bounds) and by the running loop's limits "
+    "(`GET /api/loop` -> limits.setpoint_min_hz/max_hz): 422 outside either.",
     responses=CONTROL_ERRORS,
 )
 def force_setpoint(body: ForceSetpointRequest, operator: OperatorDep, target: TargetDep) -> dict:
@@ -134,7 +170,9 @@ def force_setpoint(body: ForceSetpointRequest, operator: OperatorDep, target: Ta
     description="Refused (409) unless the tip is retracted. The choice survives restarts.",
     responses={**CONTROL_ERRORS, **NOT_FOUND},  # an unknown design_id is a 404 (store.designs.document)
 )
-def load_design(body: LoadDesignRequest, operator: OperatorDep, target: TargetDep, store: StoreDep) -> dict:
+def load_design(
+    body: LoadDesignRequest, operator: OperatorDep, target: TargetDep, store: StoreDep, audit: AuditDep
+) -> dict:
     text = store.designs.document(body.design_id)  # 404 when unknown
     doc = parse_design(json.loads(text), f"design {body.design_id}")
     try:
@@ -142,5 +180,5 @@ def load_design(body: LoadDesignRequest, operator: OperatorDep, target: TargetDe
     except CommandRefused as exc:
         raise _refused(exc) from None
     store.settings.set(LOOP_DESIGN_KEY, body.design_id)
-    store.log_event("design_loaded", f"design {body.design_id} loaded", origin=operator.client)
+    audit("design_loaded", f"design {body.design_id} loaded", origin=operator.client)
     return {"design_id": body.design_id}

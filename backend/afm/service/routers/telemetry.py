@@ -16,6 +16,11 @@ of them, or more messages than ``CLIENT_MESSAGES_PER_S`` allows (burst
 ``CLIENT_MESSAGE_BURST``), close the connection (1008, policy violation).
 The server refuses messages beyond its frame limit itself (``afm serve``:
 64 KiB, close code 1009).
+
+At most ``max_telemetry_clients`` (a setting) connections are served at once:
+one more is refused with HTTP 503 and ``Retry-After`` before the upgrade
+(the WebSocket denial response, which uvicorn supports); a server without it
+would accept and close at once with code 1013 (try again later).
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ import json
 import time
 
 from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect
+from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 
 from afm_shared.schemas import StateMsg, TelemetryConfig, TelemetryHello
@@ -41,6 +47,9 @@ MAX_CLIENT_ERRORS = 20
 CLIENT_MESSAGES_PER_S = 20.0
 CLIENT_MESSAGE_BURST = 50.0
 POLICY_VIOLATION = 1008
+TRY_AGAIN_LATER = 1013
+#: seconds a client refused for the client cap is told to wait
+RETRY_AFTER_S = 5
 
 
 def _decimation(loop_rate: float, rate_hz: float) -> int:
@@ -49,6 +58,32 @@ def _decimation(loop_rate: float, rate_hz: float) -> int:
 
 @router.websocket("/ws/telemetry")
 async def telemetry(ws: WebSocket, rate_hz: float = Query(1000.0, gt=0, le=50000)) -> None:
+    state = ws.app.state
+    cap = state.settings.max_telemetry_clients
+    serving = getattr(state, "telemetry_clients", 0)  # counted on the event loop: no lock needed
+    if serving >= cap:
+        await _refuse(ws, f"{serving} telemetry clients are connected, the most this service serves "
+                          f"(setting max_telemetry_clients = {cap}): try again later")  # fmt: skip
+        return
+    state.telemetry_clients = serving + 1
+    try:
+        await _stream(ws, rate_hz)
+    finally:
+        state.telemetry_clients -= 1
+
+
+async def _refuse(ws: WebSocket, reason: str) -> None:
+    """HTTP 503 before the upgrade; close code 1013 after it where the server cannot refuse an upgrade."""
+    try:
+        await ws.send_denial_response(
+            JSONResponse({"detail": reason}, status_code=503, headers={"Retry-After": str(RETRY_AFTER_S)})
+        )
+    except RuntimeError:  # no WebSocket denial response extension
+        await ws.accept()
+        await ws.close(TRY_AGAIN_LATER, reason[:120])
+
+
+async def _stream(ws: WebSocket, rate_hz: float) -> None:
     app = ws.app
     target = app.state.target
     await ws.accept()

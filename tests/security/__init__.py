@@ -1,0 +1,1 @@
+"""The hostile-client and careless-operator suite (issue 10): each attack reproduced, the defence asserted."""

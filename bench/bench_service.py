@@ -129,7 +129,9 @@ def main(quick: bool = False) -> dict:
         try:
             time.sleep(2.0)
             idle_rss = _rss_mb(b.proc.pid)
-            tele = [telemetry(b.url, k, seconds=4.0 if quick else 10.0, repeat=1 if quick else 3) for k in (1, 10, 50)]
+            tele = [
+                telemetry(b.url, k, seconds=4.0 if quick else 10.0, repeat=1 if quick else 3) for k in (1, 4, 8)
+            ]  # 8: the cap
             synth = misses_during_synthesis(b, 20.0 if quick else 60.0)
         finally:
             b.stop()

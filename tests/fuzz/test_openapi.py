@@ -28,7 +28,10 @@ from __future__ import annotations
 
 import collections
 import itertools
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import httpx
 import pytest
@@ -248,6 +251,30 @@ def test_a_405_lists_every_method_of_its_path(service, api_schema):
                 r = c.request(method, url)
                 assert r.status_code == 405, (method, path, r.text)
                 assert set(r.headers["allow"].split(", ")) == documented, (method, path, r.headers["allow"])
+
+
+def test_schemathesis_run_with_every_check_passes(tmp_path):
+    """The command line the issue names: ``schemathesis run --checks all`` with the operator token, 0 failures.
+
+    Every operation, every phase (examples, coverage, fuzzing, stateful
+    through the schema's links), fixed seed. Its requests carry one client
+    name but no lease id: once a generated request holds the lease the
+    others are answered 409 (documented), which every check accepts. A
+    service of its own: the lease its requests leave taken lapses with it.
+    """
+    with serve_cli(tmp_path / "data") as service:
+        run = subprocess.run(
+            [
+                str(Path(sys.executable).with_name("schemathesis")), "run", f"{service.url}/openapi.json",
+                "--checks", "all", "--max-examples", "10", "--seed", "1", "--request-timeout", "30",
+                "-H", f"Authorization: Bearer {service.token}", "-H", "X-AFM-Client: schemathesis-cli",
+            ],
+            capture_output=True, text=True, timeout=600,
+        )  # fmt: skip
+    summary = run.stdout[run.stdout.rfind("SUMMARY") :]
+    print(summary)
+    assert run.returncode == 0, run.stdout[-6000:]
+    assert "Tested: 21" in summary and " passed" in summary and "failed" not in summary
 
 
 def test_the_loop_runs_on_after_the_fuzzing(service):

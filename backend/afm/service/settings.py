@@ -137,7 +137,7 @@ class Settings:
     max_sweep_samples: int = 3_000_000
     job_time_limit_s: float = 600.0
     max_jobs_per_client: int = 4
-    max_telemetry_clients: int = 16
+    max_telemetry_clients: int = 8
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "data_dir", Path(self.data_dir))

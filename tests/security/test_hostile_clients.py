@@ -239,6 +239,17 @@ def test_a_failed_control_request_still_gives_its_client_the_lease_id(service):
         assert c.delete("/api/lease").status_code == 200  # so it can give control back
 
 
+def all_events(client: httpx.Client, kind: str) -> list[dict]:
+    """Every event of ``kind`` in the audit log, page by page (the loop logs its own retracts too)."""
+    events, before = [], None
+    while True:
+        params = {"kind": kind, "limit": 1000} | ({"before_id": before} if before else {})
+        page = client.get("/api/events", params=params).json()
+        events += page["events"]
+        if (before := page["next_before_id"]) is None:
+            return events
+
+
 # --- the retract under attack --------------------------------------------------------------------------
 
 
@@ -254,7 +265,9 @@ def test_the_retract_answers_under_a_body_flood_and_200_websocket_clients(servic
     )
     assert len(lat_ms) > 0
     for status, out in res["answers"]:
-        assert status == 200 and out["accepted"] and out["delivered"], out
+        assert status == 200 and out["accepted"], out
+        # taken by the loop; a loop stalled by the load past RETRACT_CONFIRM_S says so (it still runs the command)
+        assert out["delivered"] or any("did not confirm" in w for w in out["warnings"]), out
         assert out["audit"] in ("written", "pending"), out
     a = res["attacker"]
     assert a.get("ws_served", 0) > 0 and a.get("/api/loop/retract 200", 0) > 0  # the attack did run
@@ -263,8 +276,7 @@ def test_the_retract_answers_under_a_body_flood_and_200_websocket_clients(servic
         assert c.get("/api/health").json()["status"] == "ok"  # the loop runs on
         deadline = time.monotonic() + 30  # "pending" records reach the disk after their answer
         while True:
-            retracts = c.get("/api/events", params={"kind": "retract", "limit": 1000}).json()["events"]
-            logged = sum(e["origin"].startswith("victim@") for e in retracts)
+            logged = sum(e["origin"].startswith("victim@") for e in all_events(c, "retract"))
             if logged == len(lat_ms) or time.monotonic() > deadline:
                 break
             time.sleep(0.1)

@@ -159,7 +159,11 @@ class SelectorControl:
         self._switch = gui.add_html("")
         self._dropdown.on_update(self._on_change)
 
-    def _on_change(self, event: viser.GuiEvent) -> None:
+    async def _on_change(self, event: viser.GuiEvent) -> None:
+        # A coroutine, so that viser runs it on its own loop right after storing the operator's choice. A
+        # plain function waits in viser's thread pool, and meanwhile the periodic state sync (on the UI's
+        # loop) could write the backend's position back: the move then read the old position and sent it
+        # (seen in the e2e suite: "Controller 2" chosen, "force" sent, the mode stayed force_control).
         if event.client is None:  # our own assignment (state sync), not the operator
             return
         position = d.SELECTOR_POSITIONS[self._dropdown.value]

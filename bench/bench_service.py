@@ -65,11 +65,23 @@ class Backend:
         self.proc.wait(20)
 
 
+async def _connect(url: str, rate_hz: float):
+    """A telemetry connection; while the previous run's clients are still counted (the cap: 503), try again."""
+    deadline = time.monotonic() + 30
+    while True:
+        try:
+            return await websockets.connect(
+                url.replace("http", "ws") + f"/ws/telemetry?rate_hz={rate_hz}", compression=None, max_size=2**24
+            )
+        except websockets.InvalidStatus as exc:
+            if exc.response.status_code != 503 or time.monotonic() > deadline:
+                raise
+            await asyncio.sleep(0.5)
+
+
 async def _client(url: str, seconds: float, rate_hz: float) -> tuple[int, list[float], bool]:
     n, lat, overflow = 0, [], False
-    async with websockets.connect(
-        url.replace("http", "ws") + f"/ws/telemetry?rate_hz={rate_hz}", compression=None, max_size=2**24
-    ) as ws:
+    async with await _connect(url, rate_hz) as ws:
         await ws.recv()
         end = time.monotonic() + seconds
         while time.monotonic() < end:

@@ -171,6 +171,7 @@ def measure(quick: bool) -> dict:
             page.goto(f"http://127.0.0.1:{uport}")
             page.get_by_role("button", name="Take control", exact=True).wait_for(timeout=60_000)
             page.locator("[data-testid=link][data-up='1']").wait_for(timeout=60_000)
+            log_in(page, token)
             page.wait_for_timeout(2_000 if quick else 11_000)  # fill the 10 s window
             cdp = ctx.new_cdp_session(page)
             cdp.send("Performance.enable")
@@ -181,7 +182,7 @@ def measure(quick: bool) -> dict:
             cpu = (cpu_seconds(ui.pid) - cpu0) / span
             main_thread = (_task_seconds(cdp) - busy0) / span
             load = (load0 + os.getloadavg()[0]) / 2
-            latencies = click_latencies(page, api, token, 5 if quick else 20)
+            latencies = click_latencies(page, api, 5 if quick else 20)
             ctx.close()
     finally:
         rss = memory.close()
@@ -223,15 +224,24 @@ def _task_seconds(cdp) -> float:
     return metrics["TaskDuration"]
 
 
-def click_latencies(page, api: str, token: str, runs: int) -> list[float]:
+def log_in(page, token: str) -> None:
+    """The tab logs in as operator (a viewer cannot take control): the token into "Operator token", "Log in"."""
+    field = page.locator("xpath=//label[normalize-space()='Operator token']/ancestor::div[.//input][1]//input")
+    field.fill(token)
+    page.wait_for_timeout(500)  # the typed value reaches the UI before the click
+    page.get_by_role("button", name="Log in", exact=True).click()
+    page.locator("[data-testid=login][data-in='1']").wait_for(timeout=30_000)
+
+
+def click_latencies(page, api: str, runs: int) -> list[float]:
     """Click "Take control", time until the backend grants the lease to the tab (ms)."""
     page.evaluate("() => document.addEventListener('click', () => { window.__benchClick = Date.now() / 1000; }, true)")
     name = re.search(r"this tab is (\S+?)\)", page.locator("[data-testid=lease]").inner_text())[1]
-    headers = {"Authorization": f"Bearer {token}", "X-AFM-Client": name}
     out = []
     with httpx.Client(base_url=api, timeout=5) as client:
         for _ in range(runs):
-            client.delete("/api/lease", headers=headers)  # released: the button is enabled again
+            if client.get("/api/lease").json().get("holder") == name:  # only the tab has its lease id
+                page.get_by_role("button", name="Release control", exact=True).click()
             take = page.get_by_role("button", name="Take control", exact=True)
             page.wait_for_function(
                 "() => !document.querySelector('[data-testid=lease]')?.dataset.holder", timeout=10_000

@@ -20,7 +20,7 @@ from afm.protocols.runs import run_protocol
 from afm.protocols.supervisor import Supervisor
 from afm.simulation import kernel as kn
 from afm.simulation.engine import SensorSupervision, Simulator
-from tests.faults.conftest import after, landed_sweep, phase_at, with_faults
+from tests.faults.conftest import after, landed_sweep, phase_at, protocol_iii_from, with_faults
 
 DT = 2e-5
 #: what each fault kind is: the sensor that fails
@@ -244,6 +244,25 @@ def test_a_dust_particle_during_the_landing_reaches_the_contact_threshold_early(
     assert out.state == "done" and "contact_threshold" in out.kinds() and "limit_hit" not in out.kinds()
     assert out.final_phase == "retract"
     assert out.min_gap_m > hard_contact_m
+
+
+def test_a_detection_the_characterisation_cannot_confirm_is_retried_and_the_tip_lands(paper_design, sim_config,
+                                                                                     marks):  # fmt: skip
+    """A particle of 300 nm under the approaching tip (gone 0.3 s after it is felt) makes Protocol III detect 300 nm
+    before the sample, farther than its growing sine reaches (detection + 200 nm); the same happens when noise on the
+    electrostatic tail crosses the detection threshold early. The plan withdraws under controller 1 and extends again,
+    without a coarse step: the tip lands on the real sample, and the PID is tuned on the second characterisation."""
+    config = with_faults(sim_config, {"kind": "dust_particle", "start_s": 0.3, "duration_s": 1.4, "magnitude": 300e-9})
+    res, _ = run_protocol(paper_design, protocol_iii_from(1e-6), None, config)
+    kinds = [e["kind"] for e in res.events if e["kind"] not in ("protocol_phase", "switch")]
+    assert res.state == "done", res.message
+    assert kinds[:4] == ["contact_detected", "limit_hit", "contact_detected", "contact_threshold"], kinds
+    first, second = (e["detail"]["z_m"] for e in res.events if e["kind"] == "contact_detected")
+    assert second - first > 250e-9  # the first detection was the particle, the second the sample
+    phases = [e["detail"].get("phase") for e in res.events if e["kind"] == "protocol_phase"]
+    assert phases[phases.index("characterise") + 1] == "retry" and "coarse" not in phases
+    assert np.all(res.records[:, kn.C_COARSE] == res.records[0, kn.C_COARSE])
+    assert res.records[:, kn.C_GAP].min() > marks.periodic_contact_gap_m
 
 
 @pytest.mark.parametrize("duration_s", [0.03, 1.0])

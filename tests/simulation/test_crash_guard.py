@@ -177,14 +177,15 @@ def test_the_normal_landing_keeps_its_margin_on_the_90_grid_models(shared, paper
 @pytest.mark.parametrize("index", [0, 44, 89])
 def test_protocol_iii_without_its_contact_exit_never_touches(paper_design, sim_default, grid_models, index):
     # the whole woodpecker: a few coarse steps (3 um), then characterise without the threshold; after its time limit
-    # the plan withdraws and would step the coarse stage into the sample it has felt: refused
+    # the plan withdraws and extends again (its retry), three times, then gives up: retracted, in a fault
     proto = without_contact_exit("protocol-iii", initial_gap_m=3e-6)
     cfg = sim_default.model_copy(update={"seed": run_seed(3, index)})
     res, s = run_protocol(paper_design, proto, grid_models[index], cfg, max_time_s=200)
     print(f"Protocol III without contact exit, model {index}: {res.state}, margin {s['margin_m'] * 1e9:.2f} nm")
     assert not s["touched"] and s["margin_m"] > 0.5e-9
-    # the guard held the tip until the plan gave up, and refused the coarse step into the sample; or it tripped
-    assert res.state == "fault" and ("coarse step refused" in res.message or "crash guard" in res.message)
+    # the guard held the tip on every try until the plan gave up (its bounded retry); or it tripped
+    assert res.state == "fault" and ("'retry' entered more than 3 times" in res.message or "crash guard" in res.message)
+    assert res.phase_names[int(res.records[-1, kn.C_PHASE])] in ("safety-retract", "retracted")
 
 
 @pytest.mark.slow

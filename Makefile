@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: setup run test lint format bench default-design clean
+.PHONY: setup run test lint format bench screenshots default-design clean
 
 setup: $(STAMP)
 
@@ -34,6 +34,10 @@ format: setup
 
 bench: setup
 	$(BIN)/python bench/run.py
+
+# The operator's screen in its main situations, regenerated into docs/ui/ (real backend, UI and Chromium).
+screenshots: setup
+	$(BIN)/python -m tests.e2e.screenshots
 
 # Regenerate the design the product ships as its default (tests check it matches).
 default-design: setup

@@ -10,6 +10,14 @@ software-rendered 3D, as on the development machines). Targets:
 - click-to-backend-command latency < 100 ms: the browser's click on
   "Take control" (timestamped in the page, capture phase) to the backend
   granting the lease to that tab (``GET /api/lease`` polled every ~2 ms).
+  Beside it, the click's delivery: how long the browser took from the
+  click (Playwright's, through the browser's input path) to handing it to
+  the page.
+
+Each is measured in four conditions: the machine quiet or loaded by
+paper-preset syntheses (``afm design``, one after the other), and the
+tab's 3D view hidden (as a tab opens) or shown ("Show 3D view"). Both
+targets must hold with the 3D view hidden, quiet and loaded.
 - frontend RSS < 300 MB: the UI process, sampled through the whole run.
 
 Usage: ``python bench/bench_ui.py [--quick]``; writes ``bench/results/ui.json``.
@@ -146,6 +154,87 @@ _COUNT_UPDATES = """async (seconds) => {
 }"""
 
 
+#: the situations measured: the machine quiet or loaded by synthesis jobs; the 3D view hidden (as a tab opens)
+#: or shown (the operator ticked "Show 3D view"; rendered in software without a GPU)
+CONDITIONS = (("quiet", False), ("quiet", True), ("synthesis", False), ("synthesis", True))
+
+
+class SynthesisLoad:
+    """Keeps a paper-preset synthesis running beside the UI (``afm design``, one after the other), as a control
+    engineer loads the machine. A process of its own: the tab holds the control lease, which a design job of
+    the service would need."""
+
+    def __init__(self, out: Path):
+        self._args = [str(BIN / "afm"), "design", "--preset", "paper", "--out", str(out), "--quiet"]
+        self._stop = threading.Event()
+        self._proc: subprocess.Popen | None = None
+        self.jobs = 0
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self._proc = subprocess.Popen(self._args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            self.jobs += 1
+            while self._proc.poll() is None and not self._stop.wait(0.2):
+                pass
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._proc is not None and self._proc.poll() is None:
+            self._proc.kill()
+        self._thread.join()
+
+
+def show_scene(page, shown: bool) -> None:
+    """Tick or untick the tab's "Show 3D view" (a real click), wait until the canvas is (not) drawn."""
+    box = page.get_by_label("Show 3D view", exact=True)
+    if box.is_checked() != shown:
+        box.click(timeout=120_000)
+    page.wait_for_function(
+        "(shown) => { const c = document.querySelector('canvas[data-engine]');"
+        " return !!c && (getComputedStyle(c).display !== 'none') === shown; }",
+        arg=shown,
+        timeout=60_000,
+    )
+    page.wait_for_timeout(1_000)
+
+
+def percentile(values: list[float], q: float) -> float:
+    v = sorted(values)
+    return v[min(len(v) - 1, round(q * (len(v) - 1)))]
+
+
+def summary_ms(values: list[float]) -> dict:
+    return {"median": statistics.median(values), "p95": percentile(values, 0.95), "max": max(values),
+            "min": min(values), "runs": len(values)}  # fmt: skip
+
+
+def measure_condition(ctx, page, api: str, ui_pid: int, quick: bool, scene: bool) -> dict:
+    show_scene(page, scene)
+    cdp = ctx.new_cdp_session(page)
+    cdp.send("Performance.enable")
+    busy0 = _task_seconds(cdp)
+    cpu0, t0, load0 = cpu_seconds(ui_pid), time.monotonic(), os.getloadavg()[0]
+    rate = page.evaluate(_COUNT_UPDATES, 5 if quick else 15)
+    span = time.monotonic() - t0
+    cpu = (cpu_seconds(ui_pid) - cpu0) / span
+    main_thread = (_task_seconds(cdp) - busy0) / span
+    cdp.detach()
+    command, delivery = click_latencies(page, api, 4 if quick else (8 if scene else 20))
+    return {
+        "update_rate_hz": rate["updates"] / rate["seconds"],
+        "browser_fps": rate["frames"] / rate["seconds"],
+        "points": rate["points"],
+        "click_to_command_ms": summary_ms(command),
+        "click_delivery_ms": summary_ms(delivery),
+        "frontend_cpu_fraction": cpu,
+        # context: the browser's main thread busy fraction, and the machine's load (other work slows the browser)
+        "browser_main_thread_busy_fraction": main_thread,
+        "machine_load_average_1min": (load0 + os.getloadavg()[0]) / 2,
+    }
+
+
 def measure(quick: bool) -> dict:
     from playwright.sync_api import sync_playwright
 
@@ -158,6 +247,7 @@ def measure(quick: bool) -> dict:
     memory = Memory(ui.pid)
     api = f"http://127.0.0.1:{bport}"
     token = (data / "operator-token").read_text().strip()
+    conditions, jobs = {}, 0
     try:
         with sync_playwright() as p:
             ctx = p.chromium.launch_persistent_context(
@@ -165,55 +255,51 @@ def measure(quick: bool) -> dict:
                 executable_path=CHROMIUM,
                 headless=True,
                 args=CHROMIUM_ARGS,
-                viewport={"width": 1000, "height": 720},
+                viewport={"width": 1280, "height": 900},
             )
+            ctx.set_default_timeout(60_000)
             page = ctx.pages[0]
             page.goto(f"http://127.0.0.1:{uport}")
             page.get_by_role("button", name="Take control", exact=True).wait_for(timeout=60_000)
             page.locator("[data-testid=link][data-up='1']").wait_for(timeout=60_000)
             log_in(page, token)
             page.wait_for_timeout(2_000 if quick else 11_000)  # fill the 10 s window
-            cdp = ctx.new_cdp_session(page)
-            cdp.send("Performance.enable")
-            busy0 = _task_seconds(cdp)
-            cpu0, t0, load0 = cpu_seconds(ui.pid), time.monotonic(), os.getloadavg()[0]
-            rate = page.evaluate(_COUNT_UPDATES, 5 if quick else 15)
-            span = time.monotonic() - t0
-            cpu = (cpu_seconds(ui.pid) - cpu0) / span
-            main_thread = (_task_seconds(cdp) - busy0) / span
-            load = (load0 + os.getloadavg()[0]) / 2
-            latencies = click_latencies(page, api, 5 if quick else 20)
+            load = None
+            try:
+                for machine, scene in CONDITIONS:
+                    if machine == "synthesis" and load is None:
+                        load = SynthesisLoad(data / "load-design.json")
+                        page.wait_for_timeout(3_000)  # the job is running
+                    name = f"{machine}, 3D view {'shown' if scene else 'hidden'}"
+                    conditions[name] = measure_condition(ctx, page, api, ui.pid, quick, scene)
+                    print(f"  {name}: {json.dumps(conditions[name])}", file=sys.stderr, flush=True)
+            finally:
+                if load is not None:
+                    load.close()
+                    jobs = load.jobs
             ctx.close()
     finally:
         rss = memory.close()
         stop(ui)
         stop(backend)
-    lat = sorted(latencies)
+    default = conditions["quiet, 3D view hidden"]
+    loaded = conditions["synthesis, 3D view hidden"]
     result = {
-        "update_rate": {
-            **rate,
-            "rate_hz": rate["updates"] / rate["seconds"],
-            "browser_fps": rate["frames"] / rate["seconds"],
-        },
-        "click_to_command_ms": {
-            "median": statistics.median(lat),
-            "p95": lat[min(len(lat) - 1, round(0.95 * (len(lat) - 1)))],
-            "max": lat[-1],
-            "min": lat[0],
-            "runs": len(lat),
-        },
+        # the tab as it opens (3D view hidden) on a quiet machine: the figures the README quotes first
+        "update_rate": {"rate_hz": default["update_rate_hz"], "browser_fps": default["browser_fps"]},
+        "click_to_command_ms": default["click_to_command_ms"],
+        "conditions": conditions,
+        "synthesis_jobs_run": jobs,
         "frontend_rss_mb": rss,
-        "frontend_cpu_fraction": cpu,
-        # context: the browser's main thread busy fraction, and the machine's load (other work slows the browser)
-        "browser_main_thread_busy_fraction": main_thread,
-        "machine_load_average_1min": load,
         "telemetry_rate_hz": 1000,
         "window_s": 10,
+        "viewport": "1280x900",
     }
     result["targets"] = TARGETS
     result["meets"] = {
-        "update_rate": result["update_rate"]["rate_hz"] >= TARGETS["update_rate_hz_min"],
-        "click_latency": result["click_to_command_ms"]["p95"] < TARGETS["click_latency_ms_max"],
+        "update_rate": min(default["update_rate_hz"], loaded["update_rate_hz"]) >= TARGETS["update_rate_hz_min"],
+        "click_latency": max(default["click_to_command_ms"]["p95"], loaded["click_to_command_ms"]["p95"])
+        < TARGETS["click_latency_ms_max"],
         "frontend_rss": rss["peak_mb"] < TARGETS["frontend_rss_mb_max"],
     }
     return result
@@ -233,27 +319,30 @@ def log_in(page, token: str) -> None:
     page.locator("[data-testid=login][data-in='1']").wait_for(timeout=30_000)
 
 
-def click_latencies(page, api: str, runs: int) -> list[float]:
-    """Click "Take control", time until the backend grants the lease to the tab (ms)."""
+def click_latencies(page, api: str, runs: int) -> tuple[list[float], list[float]]:
+    """Click "Take control": ms from the page's click event to the backend granting the lease to the tab, and ms
+    the browser took to deliver the click (Playwright's click call, input through the browser, to its return)."""
     page.evaluate("() => document.addEventListener('click', () => { window.__benchClick = Date.now() / 1000; }, true)")
     name = re.search(r"this tab is (\S+?)\)", page.locator("[data-testid=lease]").inner_text())[1]
-    out = []
+    command, delivery = [], []
     with httpx.Client(base_url=api, timeout=5) as client:
         for _ in range(runs):
             if client.get("/api/lease").json().get("holder") == name:  # only the tab has its lease id
-                page.get_by_role("button", name="Release control", exact=True).click()
+                page.get_by_role("button", name="Release control", exact=True).click(timeout=120_000)
             take = page.get_by_role("button", name="Take control", exact=True)
             page.wait_for_function(
-                "() => !document.querySelector('[data-testid=lease]')?.dataset.holder", timeout=10_000
+                "() => !document.querySelector('[data-testid=lease]')?.dataset.holder", timeout=60_000
             )
             take.wait_for(state="visible")
             page.wait_for_timeout(300)
-            take.click()
+            t0 = time.monotonic()
+            take.click(timeout=120_000)
+            delivery.append((time.monotonic() - t0) * 1e3)
             while client.get("/api/lease").json().get("holder") != name:
                 time.sleep(0.002)
             seen = time.time()
-            out.append((seen - page.evaluate("() => window.__benchClick")) * 1e3)
-    return out
+            command.append((seen - page.evaluate("() => window.__benchClick")) * 1e3)
+    return command, delivery
 
 
 def main(quick: bool = False) -> dict:

@@ -93,13 +93,14 @@ def main() -> None:
             f"{r['latency_max_ms']:.1f} ms; audit {r['audit']}; loop deadline misses {r['deadline_misses']}"
         )
     u = bench_ui.main(quick)
-    c = u["click_to_command_ms"]
-    say(
-        f"- browser UI (Chromium, 10 s window of 1 kHz telemetry): {u['update_rate']['rate_hz']:.1f} chart "
-        f"updates/s; click to backend command median {c['median']:.1f} ms, p95 {c['p95']:.1f} ms "
-        f"(min {c['min']:.1f}, max {c['max']:.1f}, {c['runs']} clicks); frontend RSS peak "
-        f"{u['frontend_rss_mb']['peak_mb']:.0f} MB"
-    )
+    for name, r in u["conditions"].items():
+        c, dl = r["click_to_command_ms"], r["click_delivery_ms"]
+        say(
+            f"- browser UI (Chromium, 10 s window of 1 kHz telemetry), {name}: {r['update_rate_hz']:.1f} chart "
+            f"updates/s; click to backend command median {c['median']:.1f} ms, p95 {c['p95']:.1f} ms "
+            f"({c['runs']} clicks); click delivery by the browser median {dl['median']:.0f} ms, max {dl['max']:.0f} ms"
+        )
+    say(f"- UI process RSS peak {u['frontend_rss_mb']['peak_mb']:.0f} MB")
     text = "\n".join(out) + "\n"
     print(text, end="")
     RESULTS.mkdir(exist_ok=True)

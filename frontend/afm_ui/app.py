@@ -39,9 +39,9 @@ from .panels.controls import ControlsPanel, add_controls_panel, add_retract_butt
 from .panels.designs import DesignsPanel, add_designs_panel
 from .panels.live_plots import LivePlots, add_live_plots
 from .panels.login import LoginPanel, add_login_panel
-from .panels.probe_scene import ProbeScene, add_probe_scene
+from .panels.probe_scene import ProbeScene, add_probe_scene, add_scene_toggle
 from .panels.status import StatusPanel, add_status_panel
-from .panels.sweeps import SweepsPanel, add_sweeps_panel
+from .panels.sweeps import SweepsPanel, add_force_curve, add_sweeps_panel
 from .state import LiveView, LoopModel, notification_for
 from .tab import Tab, tab_name
 
@@ -82,20 +82,37 @@ class TabPanels:
     designs: DesignsPanel
 
 
+#: width of the charts column (px): the science gets the main area, the 3D view what is left; the operator
+#: drags the divider or minimises the column (viser's dock), e.g. to enlarge the scene
+CHARTS_WIDTH_PX = 760
+
+
 def build_tab(tab: Tab) -> TabPanels:
-    """The layout of one tab: status and Retract on top, then Live / Sweeps / Designs."""
+    """The layout of one tab.
+
+    Left, the charts column: position, Delta-f, voltage and Delta-f(z), one
+    below the other. Right, the control panel: status and Retract on top,
+    then Live (controls, and the switch that shows the 3D view of the probe
+    between the two columns) / Sweeps / Designs.
+    """
     gui = tab.gui
     gui.configure_theme(control_width="large", show_logo=False, show_share_button=False, brand_color=(28, 126, 214))
     gui.main_panel.dock_right()
     status = add_status_panel(tab)
     login = add_login_panel(tab)
     add_retract_button(tab)
-    tabs = gui.add_tab_group()
-    with tabs.add_tab("Live", viser.Icon.CHART_LINE):
-        controls = add_controls_panel(tab)
+    charts = gui.add_panel()
+    with charts.add_tab("Charts", viser.Icon.CHART_LINE):
         plots = add_live_plots(tab)
+        curve = add_force_curve(tab)
+    charts.dock_left()
+    charts.set_width(CHARTS_WIDTH_PX)
+    tabs = gui.add_tab_group()
+    with tabs.add_tab("Live", viser.Icon.ADJUSTMENTS):
+        controls = add_controls_panel(tab)
+        add_scene_toggle(gui)
     with tabs.add_tab("Sweeps", viser.Icon.WAVE_SINE):
-        sweeps = add_sweeps_panel(tab)
+        sweeps = add_sweeps_panel(tab, curve)
     with tabs.add_tab("Designs", viser.Icon.CPU):
         designs = add_designs_panel(tab)
     return TabPanels(tab, status, login, controls, plots, sweeps, designs)
@@ -189,6 +206,10 @@ class OperatorUI:
             if msg.kind in ("sweep_started", "sweep_done", "design_loaded", "job_progress", "storage_fault"):
                 self._lists_due.set()
             if msg.kind == "sweep_done":  # the backend commits the sweep's last block just after
+                sweep_id = msg.detail.get("sweep_id")
+                if isinstance(sweep_id, str):
+                    for panels in self.tabs.values():
+                        panels.sweeps.sweep_finished(sweep_id)
                 self.loop.call_later(1.5, self._lists_due.set)
 
     def on_disconnected(self, reason: str, attempts: int, retry_in_s: float) -> None:

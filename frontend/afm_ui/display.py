@@ -32,7 +32,7 @@ MODE_STYLE: dict[str, tuple[str, str]] = {
     "retracted": ("Retracted", GREY),
     "approaching": ("Approaching the sample", BLUE),
     "landing": ("Landing: characterising the force region", ORANGE),
-    "in_contact_region": ("In contact region (landed)", GREEN),
+    "in_contact_region": ("Landed: controller 2 holds the tip", GREEN),
     "force_control": ("Force control", PURPLE),
     "sweeping": ("Force-distance sweep", TEAL),
     "retracting": ("Retracting", YELLOW),

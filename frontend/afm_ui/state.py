@@ -33,7 +33,7 @@ from afm_shared.schemas import (
 )
 from afm_shared.schemas.loop import FLAG_RECORDING
 
-from .display import ForceRegion
+from .display import ForceRegion, length, region_label
 
 #: Delta-f levels at which the shipped protocols declare an attractive force
 #: (their "contact_detected" exit) and the contact (their "contact_threshold"
@@ -69,6 +69,95 @@ def force_region(
     if delta_f_hz <= detection_hz:
         return "attractive"
     return "free"
+
+
+# --- the tip, as every panel says it ------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TipView:
+    """What the UI says about the tip, all of it from one loop state message.
+
+    The status line, the readouts' region badge, the landing progress and the
+    3D scene read this and nothing else, so they cannot contradict each other
+    (issue 11: after a sweep the header said "in contact region" while the
+    scene said "free space"; during a landing the scene said "not felt yet"
+    after the detection). Build it with :func:`tip_view`.
+
+    Attributes
+    ----------
+    mode : str
+        The loop's operator mode (``LoopState.mode``).
+    z_m, delta_f_hz : float
+        Fine-stage position and frequency shift of the state message.
+    region : ForceRegion
+        :func:`force_region` of that ``delta_f_hz``.
+    detection_z_m, contact_z_m : float or None
+        Where the landing detected the force and reached the contact threshold.
+    surface_m : float
+        Where the sample is drawn: the contact point, else the detection
+        point, else the end of the fine travel (the sample is at least there).
+    felt : bool
+        Whether the sample was felt (``surface_m`` is a measured point).
+    """
+
+    mode: str
+    z_m: float
+    delta_f_hz: float
+    region: ForceRegion
+    detection_z_m: float | None
+    contact_z_m: float | None
+    surface_m: float
+    felt: bool
+
+    @property
+    def to_surface_m(self) -> float:
+        """Fine-stage travel left to the drawn sample point (m); negative: beyond it."""
+        return self.surface_m - self.z_m
+
+    def where(self) -> str:
+        """``"free space, 135 nm before the contact point"``: the region and the distance, as one phrase."""
+        if not self.felt:
+            return f"{region_label(self.region)}; sample not felt yet (beyond the fine travel)"
+        point = "contact point" if self.contact_z_m is not None else "detection point"
+        gap = self.to_surface_m
+        side = "before" if gap >= 0 else "past"
+        return f"{region_label(self.region)}, {length(abs(gap))} {side} the {point}"
+
+
+def tip_view(state: LoopState | None) -> TipView | None:
+    """The :class:`TipView` of a loop state (None before the first state).
+
+    >>> from afm_shared.schemas import SafetyLimits
+    >>> lim = SafetyLimits(crash_delta_f_hz=-1.0, abort_abs_delta_f_hz=5.0, u_min_v=0.0, u_max_v=100.0,
+    ...                    fine_travel_m=1.5e-6, setpoint_min_hz=-0.8, setpoint_max_hz=-0.1)
+    >>> st = LoopState(target_kind="sim", target_online=True, mode="in_contact_region", online_controller="c2",
+    ...                selector="controller2", time_s=1.0, z_m=8.4e-7, z_ref_m=8.4e-7, delta_f_hz=-0.01, u_v=60.0,
+    ...                coarse_position_m=0.0, force_setpoint_hz=-0.2, contact_detected=True,
+    ...                detection_z_m=8.55e-7, threshold_z_m=9.75e-7, limits=lim)
+    >>> v = tip_view(st)
+    >>> v.region, round(v.to_surface_m * 1e9)
+    ('free', 135)
+    """
+    if state is None:
+        return None
+    det, contact = state.detection_z_m, state.threshold_z_m
+    if contact is not None:
+        surface, felt = contact, True
+    elif det is not None:
+        surface, felt = det, True
+    else:
+        surface, felt = state.limits.fine_travel_m, False
+    return TipView(
+        mode=state.mode,
+        z_m=state.z_m,
+        delta_f_hz=state.delta_f_hz,
+        region=force_region(state.delta_f_hz, state.limits),
+        detection_z_m=det,
+        contact_z_m=contact,
+        surface_m=surface,
+        felt=felt,
+    )
 
 
 # --- telemetry window ---------------------------------------------------------------------------
@@ -306,8 +395,6 @@ class LoopModel:
         self.samples = Ring(self._capacity(rate_hz), len(COLUMNS))
         self.events: deque[EventMsg] = deque(maxlen=100)
         self.trace = SweepTrace()
-        self.detection_z_m: float | None = None
-        self.contact_z_m: float | None = None
         self.last_switch: SwitchInfo | None = None
         self.frames = 0
         self.dropped = 0
@@ -328,14 +415,9 @@ class LoopModel:
         self._take_state(msg.state)
 
     def _take_state(self, st: LoopState) -> None:
-        prev = self.state
         self.state = st
         if st.last_switch is not None:
             self.last_switch = st.last_switch
-        if st.detection_z_m is not None:
-            self.detection_z_m = st.detection_z_m
-        if prev is not None and prev.mode != st.mode and st.mode == "retracted":
-            self.contact_z_m = None  # a new landing finds its own contact point
         if st.sweep_id is not None and st.sweep_id != self.trace.sweep_id and st.mode == "sweeping":
             self.trace.start(f"sweep {st.sweep_id}", st.sweep_id)  # the sweep_started event was missed
 
@@ -366,16 +448,11 @@ class LoopModel:
     def on_event(self, ev: EventMsg) -> None:
         self.events.append(ev)
         d = ev.detail
-        if ev.kind == "contact_detected" and isinstance(d.get("z_m"), float | int):
-            self.detection_z_m = float(d["z_m"])
-        elif ev.kind == "contact_threshold" and isinstance(d.get("z_m"), float | int):
-            self.contact_z_m = float(d["z_m"])
-        elif ev.kind == "sweep_started":
+        if ev.kind == "sweep_started":
             sid = d.get("sweep_id")
             self.trace.start(f"sweep {sid}" if sid else "sweep", sid)
         elif ev.kind == "protocol_phase" and d.get("protocol") and d.get("protocol") != "sweep":
             self.trace.start("landing characterisation")
-            self.detection_z_m = self.contact_z_m = None
         elif ev.kind == "switch" and {"time_s", "from", "to", "jump_v"} <= d.keys():
             self.last_switch = SwitchInfo(
                 time_s=d["time_s"], from_controller=d["from"], to_controller=d["to"], jump_v=d["jump_v"]
@@ -407,13 +484,9 @@ class LoopModel:
         )
         return LiveView(x, z, zr, df, u, rows[-1] if rows.shape[0] else None)
 
-    def region(self) -> ForceRegion | None:
-        last = self.samples.last()
-        if last is not None:
-            return force_region(float(last[DF]), self.state.limits if self.state else None)
-        if self.state is not None:
-            return force_region(self.state.delta_f_hz, self.state.limits)
-        return None
+    def tip(self) -> TipView | None:
+        """The tip as every panel shows it: from the loop state message only (see :class:`TipView`)."""
+        return tip_view(self.state)
 
 
 # --- what a tab may do ----------------------------------------------------------------------------

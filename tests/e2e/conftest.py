@@ -121,9 +121,10 @@ def _wait_http(url: str, proc: Proc, timeout_s: float) -> None:
         time.sleep(0.1)
 
 
-def start_backend(data_dir: Path, port: int) -> Proc:
-    """``afm serve`` with the simulated AFM, answering on /api/health."""
-    proc = Proc("afm serve", [str(BIN / "afm"), "serve", "--port", str(port), "--data", str(data_dir)], clean_env())
+def start_backend(data_dir: Path, port: int, sim: Path | None = None) -> Proc:
+    """``afm serve`` with the simulated AFM (its settings ``sim``: e.g. a fault scenario), answering on /api/health."""
+    args = [str(BIN / "afm"), "serve", "--port", str(port), "--data", str(data_dir)]
+    proc = Proc("afm serve", args + (["--sim", str(sim)] if sim is not None else []), clean_env())
     proc.wait_for_line(r"afm serve: http://", 60)
     _wait_http(f"http://127.0.0.1:{port}/api/health", proc, 60)
     return proc
@@ -225,8 +226,7 @@ class Stack:
                     time.sleep(0.2)
 
 
-@pytest.fixture(scope="session")
-def chromium() -> Path:
+def install_chromium() -> Path:
     """Debian's Chromium, installed once per machine (a lock: xdist workers start together)."""
     if not CHROMIUM.exists():
         with open("/tmp/afm-e2e-chromium.lock", "w") as lock:
@@ -235,6 +235,11 @@ def chromium() -> Path:
                 subprocess.run(["bash", str(Path(__file__).with_name("ensure_chromium.sh"))], check=True, timeout=1200)
     assert CHROMIUM.exists(), "ensure_chromium.sh did not install /usr/bin/chromium"
     return CHROMIUM
+
+
+@pytest.fixture(scope="session")
+def chromium() -> Path:
+    return install_chromium()
 
 
 @pytest.fixture(scope="module")

@@ -15,7 +15,6 @@ import time
 from collections.abc import Callable
 
 from playwright.sync_api import BrowserContext, Locator, Page, expect
-from playwright.sync_api import TimeoutError as PlaywrightTimeoutError
 
 SETTLE_MS = 400  # a typed value reaches the UI server (the browser's 50 ms sender, then the round trip)
 
@@ -77,16 +76,10 @@ class OperatorPage:
         self.page.get_by_role("tab", name=tab).click()
 
     def click(self, name: str) -> None:
+        """A real click (pointer events through the browser's input path), once the button is enabled."""
         button = self.button(name)
         expect(button).to_be_enabled()
-        try:
-            button.click(timeout=15_000)
-        except PlaywrightTimeoutError:
-            # Seen once in ~30 suite runs: headless Chromium with software WebGL stopped delivering input
-            # ("element is visible, enabled and stable ... done scrolling", then nothing for 30 s) while the
-            # page itself still ran. The same click as a DOM event: if the page were hung, this would fail too.
-            print(f"click on {name!r}: no input delivered in 15 s; dispatching the click event")
-            button.dispatch_event("click")
+        button.click()
 
     def type_number(self, label: str, value: float) -> None:
         box = self.field(label)
@@ -134,6 +127,16 @@ class OperatorPage:
         self.click("Land tip")
         self.expect_mode("in_contact_region", timeout_ms=180_000)
 
+    def sweep(self, omega_rad_s: float, amplitude_nm: float, cycles: int, timeout_ms: float = 60_000) -> None:
+        """Type a sweep's parameters in the Sweeps tab, start it, wait until it ran and the tip is held again."""
+        self.show("Sweeps")
+        self.type_number("omega (rad/s)", omega_rad_s)
+        self.type_number("Amplitude (nm)", amplitude_nm)
+        self.type_number("Cycles", cycles)
+        self.click("Start sweep")
+        self.expect_mode("sweeping")
+        self.expect_mode("in_contact_region", timeout_ms=timeout_ms)
+
     def dismiss_notifications(self) -> None:
         """Close every notification at once (they also close by themselves: no waiting on each)."""
         self.page.evaluate(
@@ -143,6 +146,14 @@ class OperatorPage:
 
     def expect_notification(self, title: str, timeout_ms: float = 30_000) -> None:
         expect(self.page.get_by_text(title, exact=True).first).to_be_visible(timeout=timeout_ms)
+
+    def curve_points(self, title: str) -> int:
+        """How many z values of a curve chart have both an approach and a retract value drawn."""
+        chart = self.uplot(title)
+        if chart is None or len(chart["data"]) < 3:
+            return 0
+        _, approach, retract = chart["data"][:3]
+        return sum(a is not None and r is not None for a, r in zip(approach, retract))
 
     def uplot(self, title: str) -> dict:
         """The data a chart draws, read from viser's test hook (``window.__viserTestpoints.uplots``)."""

@@ -42,6 +42,11 @@ def test_the_page_shows_the_operator_controls(safe_stack: Stack, browser):
     wait_until(
         "the position plot shows the window", lambda: len((ui.uplot("Position") or {"data": [[]]})["data"][0]) > 100
     )
+    # the 3D view is off as the tab opens (drawn in software it starves the page's input), on when asked
+    scene = ui.page.locator("canvas[data-engine]")
+    expect(scene).to_be_hidden()
+    ui.page.get_by_label("Show 3D view", exact=True).click()
+    expect(scene).to_be_visible()
 
 
 def land(ui: OperatorPage) -> None:
@@ -62,7 +67,16 @@ def test_land_tip_reaches_the_contact_region(safe_stack: Stack, browser):
     expect(landing).to_contain_text("force detected at z =")  # from the contact_detected event
     expect(landing).to_contain_text("contact threshold at z =")  # from the contact_threshold event
     expect(ui.hook("controller")).to_have_attribute("data-controller", "c2")
-    assert safe_stack.loop()["mode"] == "in_contact_region"
+    st = safe_stack.loop()
+    assert st["mode"] == "in_contact_region"
+    # the landing's characterisation is on the Delta-f(z) chart, both branches
+    expect(ui.hook("live-trace")).to_contain_text("landing characterisation")
+    assert int(ui.hook("live-trace").get_attribute("data-n")) > 1000
+    wait_until("the characterisation drawn", lambda: ui.curve_points("Delta-f vs z") > 20, 15)
+    # one truth: the status line's region is the readouts' region, and the tip is placed before the contact point
+    expect(ui.hook("tip")).to_contain_text("before the contact point")
+    region = ui.hook("tip").get_attribute("data-region")
+    expect(ui.page.locator("[data-testid=readout-region] [data-region]")).to_have_attribute("data-region", region)
     # the picture of the live view: tall enough for the plots, without viser's notices
     ui.page.set_viewport_size({"width": 1280, "height": 1300})
     ui.dismiss_notifications()
@@ -100,20 +114,17 @@ def test_selector_moves_to_force_control_and_back(safe_stack: Stack, browser):
 def test_a_sweep_runs_and_its_csv_downloads(safe_stack: Stack, browser, tmp_path):
     ui = OperatorPage.open(browser, safe_stack.ui_url, token=safe_stack.token)
     land(ui)
-    ui.show("Sweeps")
-    ui.type_number("omega (rad/s)", 5)
-    ui.type_number("Amplitude (nm)", 40)
-    ui.type_number("Cycles", 1)
-    ui.click("Start sweep")
-    ui.expect_mode("sweeping")
-    ui.expect_mode("in_contact_region", timeout_ms=60_000)
-    expect(ui.hook("live-trace")).to_contain_text("sweep sw-")
+    ui.sweep(5, 40, 1)
 
-    def both_branches() -> bool:
-        curve = ui.uplot("Delta-f vs z") or {"data": [[], [], []]}
-        return all(any(v is not None for v in branch) for branch in curve["data"][1:3])
-
-    wait_until("approach and retract drawn", both_branches, 15)
+    # both branches over the sine's 80 nm: 16 positions of the 5 nm encoder
+    wait_until("approach and retract drawn", lambda: ui.curve_points("Delta-f vs z") >= 8, 15)
+    # the finished sweep's stored curve stays on the chart, with its metrics
+    sweep_id = httpx.get(f"{safe_stack.backend_url}/api/sweeps").json()[0]["sweep_id"]
+    expect(ui.hook("curve-title")).to_have_attribute("data-sweep", sweep_id, timeout=15_000)
+    expect(ui.hook("sweep-metrics")).to_contain_text("steepest slope")
+    expect(ui.hook("sweep-metrics")).to_contain_text("margin to touching")
+    assert ui.curve_points("Delta-f vs z") >= 8
+    expect(ui.hook("tip")).to_have_attribute("data-felt", "1")
 
     expect(ui.field("Recorded")).to_have_value(re.compile(r", done$"))  # the backend's list, newest first
     with ui.page.expect_download() as info:

@@ -263,6 +263,11 @@ def test_a_detection_the_characterisation_cannot_confirm_is_retried_and_the_tip_
     assert phases[phases.index("characterise") + 1] == "retry" and "coarse" not in phases
     assert np.all(res.records[:, kn.C_COARSE] == res.records[0, kn.C_COARSE])
     assert res.records[:, kn.C_GAP].min() > marks.periodic_contact_gap_m
+    # the characterisation's samples, and only they, carry the recording flag the UI draws Delta-f(z) from
+    flagged = (res.records[:, kn.C_FLAGS].astype(np.int64) & kn.F_RECORD) != 0
+    codes = res.records[:, kn.C_PHASE].astype(int)
+    assert {res.phase_names[c] for c in np.unique(codes[flagged])} == {"characterise", "retreat"}
+    assert not flagged[np.isin(codes, [res.phase_names.index(p) for p in ("extend", "retry", "landed", "force")])].any()
 
 
 @pytest.mark.parametrize("duration_s", [0.03, 1.0])

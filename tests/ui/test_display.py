@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import html
+
 import pytest
 
 from afm_shared.schemas import SwitchInfo
 from afm_ui import display as d
+from afm_ui.display import length, region_label
 from afm_ui.panels.controls import landing_step, switch_html
-from afm_ui.panels.status import lease_html, link_html, loop_html
-from afm_ui.state import Connection
+from afm_ui.panels.probe_scene import sample_text, tip_height
+from afm_ui.panels.status import lease_html, link_html, loop_html, tip_html
+from afm_ui.state import Connection, tip_view
 from afm_ui.tab import tab_name
 
 from .test_state import loop_state
@@ -95,15 +99,65 @@ def test_status_lines_say_who_holds_control_and_whether_the_backend_is_there():
 
 
 def test_landing_progress_goes_through_three_steps():
-    assert landing_step(loop_state(), None, None) is None
-    approach = landing_step(loop_state(mode="approaching"), None, None)
+    def step(**changes):
+        st = loop_state(**changes)
+        return landing_step(st, tip_view(st))
+
+    assert step() is None
+    approach = step(mode="approaching")
     assert approach[0] < 50 and approach[2] and approach[3].startswith("1/3")
-    char = landing_step(loop_state(mode="landing", contact_detected=True), 9.45e-7, None)
+    char = step(mode="landing", contact_detected=True, detection_z_m=9.45e-7)
     assert "force detected at z = 945.0 nm" in char[3]
-    done = landing_step(loop_state(mode="in_contact_region", contact_detected=True), 9.45e-7, 9.75e-7)
+    done = step(
+        mode="in_contact_region", contact_detected=True, detection_z_m=9.45e-7, threshold_z_m=9.75e-7, z_m=8.45e-7
+    )
     assert done[0] == 100 and not done[2] and "contact threshold at z = 975.0 nm" in done[3]
-    fault = landing_step(loop_state(mode="fault", last_fault="crash <limit>"), None, None)
+    assert "free space, 130.0 nm before the contact point" in done[3]
+    fault = step(mode="fault", last_fault="crash <limit>")
     assert "crash &lt;limit&gt;" in fault[3]
+
+
+#: the situations of issue 11 where the texts contradicted each other: (state changes, region, phrase)
+SITUATIONS = {
+    "idle": (dict(), "free", "sample not felt yet"),
+    "landing, after the detection": (
+        dict(mode="landing", z_m=9.55e-7, delta_f_hz=-0.15, contact_detected=True, detection_z_m=8.55e-7),
+        "attractive", "100.0 nm past the detection point"),
+    "landed": (
+        dict(mode="in_contact_region", z_m=7.55e-7, contact_detected=True, detection_z_m=8.55e-7,
+             threshold_z_m=9.75e-7), "free", "220.0 nm before the contact point"),
+    "after a sweep": (
+        dict(mode="in_contact_region", z_m=8.4e-7, delta_f_hz=-0.01, contact_detected=True, detection_z_m=8.55e-7,
+             threshold_z_m=9.75e-7), "free", "135.0 nm before the contact point"),
+    "force control": (
+        dict(mode="force_control", z_m=9.5e-7, delta_f_hz=-0.2, contact_detected=True, detection_z_m=8.55e-7,
+             threshold_z_m=9.75e-7), "attractive", "25.0 nm before the contact point"),
+    "after a retract": (
+        dict(mode="retracted", z_m=0.0, detection_z_m=8.55e-7, threshold_z_m=9.75e-7), "free",
+        "975.0 nm before the contact point"),
+    "after a fault": (
+        dict(mode="fault", z_m=2e-8, delta_f_hz=-0.02, last_fault="crash limit", detection_z_m=8.55e-7,
+             threshold_z_m=9.75e-7), "free", "955.0 nm before the contact point"),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("situation", list(SITUATIONS))
+def test_the_status_line_the_readouts_and_the_scene_say_the_same_about_the_tip(situation):
+    changes, region, phrase = SITUATIONS[situation]
+    st = loop_state(**changes)
+    tip = tip_view(st)
+    status = loop_html(st) + tip_html(tip)
+    label = f"z {length(st.z_m)} | {tip.where()}"  # the scene's probe label (ProbeScene.refresh)
+    assert tip.region == region and phrase in tip.where()
+    assert f'data-testid="tip" data-region="{region}"' in status and html.escape(tip.where()) in status
+    assert phrase in label and region_label(region) in label
+    assert f'data-mode="{st.mode}"' in status
+    # the sample is drawn where the texts say it was felt
+    if tip.felt:
+        assert length(tip.surface_m) in sample_text(tip)
+        assert tip_height(tip.surface_m, st.z_m) == pytest.approx(max(tip.to_surface_m / 1e-6, -0.05))
+    else:
+        assert "not felt yet" in sample_text(tip) and "not felt yet" in status
 
 
 def test_the_switch_line_shows_the_voltage_jump():

@@ -151,14 +151,16 @@ def test_the_model_follows_hello_frames_state_and_events():
     model.on_hello(TelemetryHello(loop_rate_hz=50_000, rate_hz=500, decimation=100, state=loop_state()))
     assert model.connection.connected and model.samples.capacity == 500
     model.on_frame(frame(np.arange(10) * 2e-3, df=np.full(10, -0.2)))
-    assert len(model.samples) == 10 and model.region() == "attractive"
+    assert len(model.samples) == 10
     view = model.live_view()
     assert view.t_s.size == 10 and view.latest[DF] == pytest.approx(-0.2)
     model.on_state(StateMsg(state=loop_state(mode="landing", lease_holder="tab-1")))
     assert model.lease_holder == "tab-1"
-    model.on_event(EventMsg(kind="contact_detected", time_s=1, wall_time=0, message="m", detail={"z_m": 9e-7}))
-    model.on_event(EventMsg(kind="contact_threshold", time_s=2, wall_time=0, message="m", detail={"z_m": 9.3e-7}))
-    assert (model.detection_z_m, model.contact_z_m) == (9e-7, 9.3e-7)
+    model.on_state(
+        StateMsg(state=loop_state(mode="landing", delta_f_hz=-0.2, detection_z_m=9e-7, threshold_z_m=9.3e-7))
+    )
+    tip = model.tip()  # the tip as every panel shows it: from the state, not from the newest sample or the events
+    assert (tip.region, tip.detection_z_m, tip.contact_z_m, tip.surface_m) == ("attractive", 9e-7, 9.3e-7, 9.3e-7)
     model.on_event(
         EventMsg(
             kind="switch",

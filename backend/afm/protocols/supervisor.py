@@ -318,7 +318,7 @@ class Supervisor:
             self._set_reference(phase.reference)
         exits = [Exit(e.when.signal, e.when.op, self._value(e.when.value), e.when.hold_s) for e in phase.exits]
         s.set_exits(exits)
-        s.set_phase_code(self.phase_names.index(name))
+        s.set_phase_code(self.phase_names.index(name), recording=phase.record)
         self._report_switches()
         for a in phase.actions:
             self._act(a)

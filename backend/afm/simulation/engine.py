@@ -756,8 +756,18 @@ class Simulator:
         self.switches.append({"time_s": self.time_s, "from": before, "to": "c2", "jump_v": float(jump), "rearm": True})
         return True
 
-    def set_phase_code(self, code: int) -> None:
+    def set_phase_code(self, code: int, recording: bool = False) -> None:
+        """The phase's code in every record from the next sample on, and whether the phase records.
+
+        ``recording`` sets the records' ``F_RECORD`` flag (telemetry's
+        ``FLAG_RECORDING``): the samples of a characterisation (the landing's,
+        a sweep's), which the UI's live Delta-f(z) curve is drawn from.
+        """
         self.ist[kn.PHASE] = code
+        if recording:
+            self.ist[kn.FLAGS] |= kn.F_RECORD
+        else:
+            self.ist[kn.FLAGS] &= ~kn.F_RECORD
 
     def set_safety(self, crash_df: float | None = None, abort_df: float | None = None) -> None:
         if crash_df is not None:

@@ -62,6 +62,8 @@ class SweepRecord:
             n_samples=self.n_samples,
             message=self.message,
             max_slope_hz_per_m=self.summary.get("max_slope_hz_per_m"),
+            loop_area_hz_m=self.summary.get("loop_area_hz_m"),
+            margin_m=self.summary.get("margin_m"),
         )
 
 

@@ -44,6 +44,7 @@ log = logging.getLogger("afm.targets.sim")
 #: operator-facing mode of each protocol phase (afm_shared.schemas.loop.LoopMode)
 MODES_BY_PHASE = {
     "extend": "approaching", "withdraw": "approaching", "coarse": "approaching", "approach": "approaching",
+    "retry": "approaching",
     "back_off": "landing", "characterise": "landing", "retreat": "landing",
     "landed": "in_contact_region", "force": "force_control",
     "move": "sweeping", "sweep": "sweeping", "back": "sweeping", "hold": "in_contact_region",
@@ -390,14 +391,9 @@ class SimTarget:
             return
         sweep_id, sink, _ = self._sweep
         self._sweep = None
-        sink.done(state, message, {"n_samples": self._sweep_rows})
-        self._event(
-            "sweep_done",
-            f"sweep {sweep_id} {state}: {message}",
-            sweep_id=sweep_id,
-            state=state,
-            **sim_margins(self.sim),
-        )
+        margins = sim_margins(self.sim)  # the simulator's true gap: what no real instrument can report
+        sink.done(state, message, {"n_samples": self._sweep_rows, **margins})
+        self._event("sweep_done", f"sweep {sweep_id} {state}: {message}", sweep_id=sweep_id, state=state, **margins)
 
     # --- state -------------------------------------------------------------------------------
     def _after_step(self) -> None:
@@ -417,6 +413,8 @@ class SimTarget:
             self.mode = MODES_BY_PHASE.get(cur, self.mode)
         if self.mode == "retracted":
             self.contact = False
+        elif self.mode == "approaching":  # an approach after a detection it could not confirm (a retry) starts afresh
+            self.contact, self.detection_z, self.threshold_z = False, None, None
 
     def _update_snapshot(self) -> None:
         s = self.sim
@@ -430,7 +428,7 @@ class SimTarget:
             phase=sup.current.name if sup is not None and sup.current is not None else None,
             design_id=self.design_id, design_name=self.design.name, time_s=s.time_s, z_m=s.z_m, z_ref_m=s.z_ref_m,
             delta_f_hz=s.delta_f_hz, u_v=s.u_v, coarse_position_m=s.coarse_m, force_setpoint_hz=s.setpoint_hz,
-            contact_detected=self.contact, detection_z_m=self.detection_z,
+            contact_detected=self.contact, detection_z_m=self.detection_z, threshold_z_m=self.threshold_z,
             last_switch=None if last is None else SwitchInfo(
                 time_s=last["time_s"], from_controller=_ctl(last["from"]), to_controller=_ctl(last["to"]),
                 jump_v=last["jump_v"]),

@@ -16,7 +16,7 @@ import viser
 from afm_shared.schemas import ForceSetpointRequest, LoopState, SwitchInfo
 
 from .. import display as d
-from ..state import CONTACT_HZ, DETECTION_HZ, DF, ZREF, U, Z
+from ..state import CONTACT_HZ, DETECTION_HZ, DF, ZREF, TipView, U, Z
 from ..tab import Tab
 
 
@@ -52,15 +52,15 @@ class Readouts:
             return
         z, zr, df, u = (last[Z], last[ZREF], last[DF], last[U]) if last is not None else (
             st.z_m, st.z_ref_m, st.delta_f_hz, st.u_v)  # fmt: skip
-        region = model.region() or "free"
-        region_text, region_colour, _ = d.REGION_STYLE[region]
+        tip = model.tip()
+        region_text, region_colour, _ = d.REGION_STYLE[tip.region]
         cells = [
             ("z", d.length(z), "z"),
             ("z ref", d.length(zr), "zref"),
             ("&Delta;f", d.hz(df), "df"),
             ("U", d.volts(u), "u"),
             ("coarse", d.length(st.coarse_position_m), "coarse"),
-            ("region", d.badge(region_text, region_colour), "region"),
+            ("region", f'<span data-region="{tip.region}">{d.badge(region_text, region_colour)}</span>', "region"),
         ]
         body = "".join(
             f'<div style="color:{d.GREY};font-size:0.8em">{label}</div>'
@@ -95,7 +95,7 @@ class LandControl:
     def refresh(self) -> None:
         model = self._tab.model
         self._button.disabled = not self._tab.availability().land
-        step = landing_step(model.state, model.detection_z_m, model.contact_z_m)
+        step = landing_step(model.state, model.tip())
         if step is None:
             self._progress.visible = False
             self._text.content = ""
@@ -108,14 +108,12 @@ class LandControl:
         self._text.content = f'<div data-testid="landing" style="font-size:0.9em">{text}</div>'
 
 
-def landing_step(
-    st: LoopState | None, detection_z_m: float | None, contact_z_m: float | None
-) -> tuple[float, str, bool, str] | None:
+def landing_step(st: LoopState | None, tip: TipView | None) -> tuple[float, str, bool, str] | None:
     """Progress value (0-100), colour, animated, and the sentence of the landing now; None when idle."""
-    if st is None or (st.mode == "retracted" and not st.contact_detected):
+    if st is None or tip is None or (st.mode == "retracted" and not st.contact_detected):
         return None
-    det = f"force detected at z = {d.length(detection_z_m)}" if detection_z_m is not None else ""
-    contact = f"; contact threshold at z = {d.length(contact_z_m)}" if contact_z_m is not None else ""
+    det = f"force detected at z = {d.length(tip.detection_z_m)}" if tip.detection_z_m is not None else ""
+    contact = f"; contact threshold at z = {d.length(tip.contact_z_m)}" if tip.contact_z_m is not None else ""
     if st.mode == "approaching":
         return 20.0, "blue", True, (
             f"1/3 Approach: coarse {d.length(st.coarse_position_m)}, fine {d.length(st.z_m)}; "
@@ -129,7 +127,7 @@ def landing_step(
             (f"2/3 Characterising: {det}, sine towards the contact threshold ({CONTACT_HZ:g} Hz){contact}"),
         )
     if st.mode in ("in_contact_region", "force_control", "sweeping"):
-        return 100.0, "green", False, f"3/3 Landed: {det}{contact}. The tip is held in the force region."
+        return 100.0, "green", False, f"3/3 Landed: {det}{contact}. The tip is held by controller 2: {tip.where()}."
     if st.mode == "fault":
         return 100.0, "red", False, f'<span style="color:{d.RED}">Fault: {html.escape(st.last_fault or "")}</span>'
     if st.mode == "retracting":

@@ -39,7 +39,7 @@ def _chart(
         scales={"x": up.Scale(time=False, range=(-window_s, 0.0)), "y": up.Scale(auto=True)},
         axes=(up.Axis(label="time before now (s)"), up.Axis(label=y_label, size=60)),
         legend=up.Legend(show=True, live=False),
-        height=170,
+        height=200,
     )
 
 
@@ -67,6 +67,7 @@ class LivePlots:
                 up.Series(label="Delta-f", stroke=d.ORANGE, width=1.5),
                 up.Series(label=f"detection {DETECTION_HZ:g} Hz", stroke=d.YELLOW, width=1, dash=(4.0, 4.0)),
                 up.Series(label=f"contact {CONTACT_HZ:g} Hz", stroke=d.RED, width=1, dash=(4.0, 4.0)),
+                up.Series(label="crash limit", stroke=d.PURPLE, width=1, dash=(2.0, 3.0)),
             ],
             window_s,
         )
@@ -78,7 +79,9 @@ class LivePlots:
             t = view.t_s - view.t_s[-1]
             ones = np.ones_like(t)
             self.position.data = (t, view.z_nm, view.z_ref_nm)
-            self.delta_f.data = (t, view.delta_f_hz, DETECTION_HZ * ones, CONTACT_HZ * ones)
+            st = self._tab.model.state
+            crash = st.limits.crash_delta_f_hz if st is not None else CONTACT_HZ
+            self.delta_f.data = (t, view.delta_f_hz, DETECTION_HZ * ones, CONTACT_HZ * ones, crash * ones)
             self.voltage.data = (t, view.u_v)
         self._online.content = online_html(view, self._tab.model.state)
 

@@ -7,9 +7,16 @@ space, attractive, contact, crash limit). The instrument cannot know the
 sample's height before it has felt it, so the sample is drawn at the end
 of the fine travel until the force is detected, then at the contact point
 (or the detection point until contact is reached), with the attractive
-region as a translucent layer above it.
+region as a translucent layer above it. Position, region and sample all
+come from the loop state's :class:`afm_ui.state.TipView`, like the status
+line: the scene and the texts never disagree.
 
-The scene belongs to the server: every tab sees the same probe.
+The scene belongs to the server: every tab sees the same probe. Each tab
+shows it only when its operator asks (:class:`SceneToggle`): measured in
+headless Chromium with software WebGL (no GPU, as on the lab PCs), the
+visible scene made a click on the page take up to 11 s (25 s with the
+machine loaded) although the page's own thread was idle; without it, at
+most 0.3 s (0.8 s loaded). ``bench/bench_ui.py`` measures both.
 """
 
 from __future__ import annotations
@@ -18,7 +25,7 @@ import numpy as np
 import viser
 
 from .. import display as d
-from ..state import LoopModel, Z
+from ..state import LoopModel, TipView
 
 UNIT_M = 1e-6  # one scene unit per micrometre
 SAMPLE_SIZE = 3.0
@@ -101,45 +108,34 @@ class ProbeScene:
 
     def refresh(self, model: LoopModel, now: float) -> None:
         """Move and colour the probe (``now``: monotonic seconds); cheap when nothing changed."""
-        st = model.state
-        if st is None or now - self._last_t < self._min_period:
+        tip = model.tip()
+        if tip is None or now - self._last_t < self._min_period:
             return
         self._last_t = now
-        last = model.samples.last()
-        z = float(last[Z]) if last is not None else st.z_m
-        region = model.region() or "free"
-        surface_m, known = sample_surface(model)
-        height = tip_height(surface_m, z)
+        z, region = tip.z_m, tip.region
+        height = tip_height(tip.surface_m, z)
         if self._height is None or abs(height - self._height) >= self._deadband:
             self._height, self._shown_z = height, z
             self._probe.position = (0.0, 0.0, height)
         # viser sends a property only when its value changed: these cost nothing while nothing moves
         self._tip.color = d.REGION_STYLE[region][2]
-        self._label.text = f"z {d.length(self._shown_z)} | {d.region_label(region)}"
-        if model.detection_z_m is not None and model.contact_z_m is not None:
-            band = max(model.contact_z_m - model.detection_z_m, 0.0) / UNIT_M
+        self._label.text = f"z {d.length(self._shown_z)} | {tip.where()}"
+        if tip.detection_z_m is not None and tip.contact_z_m is not None:
+            band = max(tip.contact_z_m - tip.detection_z_m, 0.0) / UNIT_M
             self._region.visible = True
             self._region.dimensions = (SAMPLE_SIZE * 0.98, SAMPLE_SIZE * 0.98, max(band, 0.005))
             self._region.position = (0.0, 0.0, 0.06 + band / 2)
         else:
             self._region.visible = False
-        self._sample_label.text = (
-            f"sample: contact at z = {d.length(surface_m)}" if known else "sample: not felt yet (below the fine travel)"
-        )
+        self._sample_label.text = sample_text(tip)
 
 
-def sample_surface(model: LoopModel) -> tuple[float, bool]:
-    """Where the sample is drawn, in fine-stage coordinates (m), and whether it was felt.
-
-    The contact point if the landing reached it, else the detection point,
-    else the end of the fine travel (the sample is at least that far).
-    """
-    if model.contact_z_m is not None:
-        return model.contact_z_m, True
-    if model.detection_z_m is not None:
-        return model.detection_z_m, True
-    travel = model.state.limits.fine_travel_m if model.state is not None else 1.5e-6
-    return travel, False
+def sample_text(tip: TipView) -> str:
+    """The sample's label: where it was felt, or that it was not (the same :class:`TipView` as the status)."""
+    if not tip.felt:
+        return "sample: not felt yet (beyond the fine travel)"
+    what = "contact threshold" if tip.contact_z_m is not None else "force detected"
+    return f"sample: {what} at z = {d.length(tip.surface_m)}"
 
 
 def tip_height(surface_m: float, z_m: float) -> float:
@@ -147,5 +143,38 @@ def tip_height(surface_m: float, z_m: float) -> float:
     return max((surface_m - z_m) / UNIT_M, -0.05)
 
 
+#: hides viser's 3D canvas (three.js marks its canvas with ``data-engine``; the charts' canvases stay);
+#: ``!important`` because react-three-fiber styles the canvas inline
+HIDE_SCENE_CSS = "<style>canvas[data-engine]{display:none !important}</style>"
+
+
+class SceneToggle:
+    """A tab's "Show 3D view" switch: the scene is drawn in this tab only while it is on (off at first).
+
+    The page's CSS is the tab's own (an HTML element carrying a style), so
+    hiding the scene in one browser leaves every other tab as it is.
+    """
+
+    def __init__(self, gui: viser.GuiApi):
+        self._style = gui.add_html(HIDE_SCENE_CSS)
+        self.checkbox = gui.add_checkbox(
+            "Show 3D view",
+            initial_value=False,
+            hint="the probe above the sample; without a GPU the browser draws it in software, which slows the page",
+        )
+        self.checkbox.on_update(lambda _: self._apply())
+
+    @property
+    def shown(self) -> bool:
+        return bool(self.checkbox.value)
+
+    def _apply(self) -> None:
+        self._style.content = "" if self.checkbox.value else HIDE_SCENE_CSS
+
+
 def add_probe_scene(server: viser.ViserServer) -> ProbeScene:
     return ProbeScene(server)
+
+
+def add_scene_toggle(gui: viser.GuiApi) -> SceneToggle:
+    return SceneToggle(gui)

@@ -11,6 +11,7 @@ import html
 import time
 
 from .. import display as d
+from ..state import TipView
 from ..tab import Tab
 
 
@@ -20,6 +21,7 @@ class StatusPanel:
         gui = tab.gui
         self._link = gui.add_html("")
         self._loop = gui.add_html("")
+        self._tip = gui.add_html("")  # its own element: the mode line above stays put while the tip moves
         self._lease = gui.add_html("")
         self._take = gui.add_button("Take control", hint="operate the instrument from this tab (the control lease)")
         self._release = gui.add_button("Release control", hint="let another tab or client take control")
@@ -40,6 +42,8 @@ class StatusPanel:
         model, tab = self._tab.model, self._tab
         self._link.content = link_html(model.connection.connected, model.connection, tab.backend.base_url)
         self._loop.content = loop_html(model.state)
+        tip = model.tip()
+        self._tip.content = tip_html(tip) if tip is not None else ""
         self._lease.content = lease_html(model.lease_holder, tab.name, tab.session.logged_in)
         can = tab.availability()
         self._take.disabled = not can.take
@@ -83,6 +87,15 @@ def loop_html(state) -> str:
         extra.append(f'<span style="color:{d.RED}">fault: {html.escape(state.last_fault)}</span>')
     tail = f'<div style="font-size:0.85em;color:{d.GREY}">{" &middot; ".join(extra)}</div>' if extra else ""
     return f'<div style="display:flex;gap:8px;flex-wrap:wrap;align-items:center">{" ".join(parts)}</div>{tail}'
+
+
+def tip_html(tip: TipView) -> str:
+    """The tip's position and region under the mode: the phrase the 3D scene's label shows too."""
+    colour = d.REGION_STYLE[tip.region][1]
+    return (
+        f'<div data-testid="tip" data-region="{tip.region}" data-felt="{int(tip.felt)}" style="font-size:0.9em">'
+        f'tip at z = <b>{d.length(tip.z_m)}</b>: <span style="color:{colour}">{html.escape(tip.where())}</span></div>'
+    )
 
 
 def lease_html(holder: str | None, me: str, logged_in: bool) -> str:

@@ -28,8 +28,13 @@ _EMPTY = np.zeros(2)
 NO_SWEEPS = "(no sweeps recorded yet)"
 
 
-def _z_scales(z_range_nm: tuple[float, float]) -> dict:
-    return {"x": up.Scale(time=False, range=z_range_nm), "y": up.Scale(auto=True)}
+#: Delta-f range of the empty chart (Hz): the landing's levels, down to the crash limit, not uPlot's 0-100
+EMPTY_DF_RANGE_HZ = (-1.1, 0.2)
+
+
+def _z_scales(z_range_nm: tuple[float, float], data: bool = True) -> dict:
+    y = up.Scale(auto=True) if data else up.Scale(auto=False, range=EMPTY_DF_RANGE_HZ)
+    return {"x": up.Scale(time=False, range=z_range_nm), "y": y}
 
 
 def nice_range(z_nm: np.ndarray, step_nm: float = 20.0) -> tuple[float, float]:
@@ -55,17 +60,18 @@ def sweep_label(s: SweepSummary) -> str:
     )
 
 
-class SweepsPanel:
+class ForceCurve:
+    """The Delta-f(z) chart in the charts column: the live curve, or a recorded sweep's, and its metrics.
+
+    Approach and retract branches in two colours, like the paper's Fig. 19;
+    under the chart the steepest slope, the loop area between the branches
+    and (simulated target) the margin the tip kept to touching.
+    """
+
     def __init__(self, tab: Tab):
-        self._tab = tab
         gui = tab.gui
-        self._omega = gui.add_number("omega (rad/s)", 0.5, min=0.01, max=100.0, step=0.1, hint="angular frequency")
-        self._amplitude = gui.add_number("Amplitude (nm)", 50.0, min=1.0, max=1500.0, step=1.0)
-        self._cycles = gui.add_number("Cycles", 2, min=1, max=50, step=1)
-        self._start = gui.add_button("Start sweep", icon=viser.Icon.WAVE_SINE)
-        self._start.on_click(lambda _: self._submit())
-        self._live_title = gui.add_html("")
-        self.curve = gui.add_uplot(
+        self.title = gui.add_html("")
+        self.chart = gui.add_uplot(
             data=(_EMPTY, _EMPTY, _EMPTY),
             series=(
                 up.Series(label="z (nm)"),
@@ -73,10 +79,48 @@ class SweepsPanel:
                 up.Series(label="retract", stroke=d.ORANGE, width=1.5),
             ),
             title="Delta-f vs z",
-            scales=_z_scales((0.0, 100.0)),
+            scales=_z_scales((0.0, 1500.0), data=False),
             axes=(up.Axis(label="z (nm)"), up.Axis(label="Delta-f (Hz)", size=60)),
-            height=220,
+            height=260,
         )
+        self.metrics = gui.add_html("")
+        self._z_range: tuple[float, float] | None = None  # until the first curve: the whole fine travel
+
+    def show(self, z_nm: np.ndarray, approach: np.ndarray, retract: np.ndarray) -> None:
+        z_range = nice_range(z_nm)
+        if z_range != self._z_range:  # a new x range rebuilds the chart: only when the curve outgrew it
+            self._z_range = z_range
+            self.chart.scales = _z_scales(z_range)
+        self.chart.data = (z_nm, approach, retract)
+
+
+def metrics_html(s: SweepSummary) -> str:
+    """Steepest slope, loop area and (simulated target) margin to touching of a finished sweep."""
+    parts = []
+    if s.max_slope_hz_per_m is not None:
+        parts.append(f"steepest slope <b>{s.max_slope_hz_per_m:.3g} Hz/m</b>")
+    if s.loop_area_hz_m is not None:
+        parts.append(f"loop area <b>{s.loop_area_hz_m:.3g} Hz&middot;m</b>")
+    if s.margin_m is not None:
+        parts.append(f"margin to touching <b>{d.length(s.margin_m)}</b> (simulated true gap)")
+    if not parts:
+        return ""
+    return (
+        f'<div data-testid="sweep-metrics" data-sweep="{html.escape(s.sweep_id)}" style="font-size:0.9em">'
+        f"{html.escape(s.sweep_id)}: {' &middot; '.join(parts)}</div>"
+    )
+
+
+class SweepsPanel:
+    def __init__(self, tab: Tab, curve: ForceCurve):
+        self._tab = tab
+        self._curve = curve
+        gui = tab.gui
+        self._omega = gui.add_number("omega (rad/s)", 0.5, min=0.01, max=100.0, step=0.1, hint="angular frequency")
+        self._amplitude = gui.add_number("Amplitude (nm)", 50.0, min=1.0, max=1500.0, step=1.0)
+        self._cycles = gui.add_number("Cycles", 2, min=1, max=50, step=1)
+        self._start = gui.add_button("Start sweep", icon=viser.Icon.WAVE_SINE)
+        self._start.on_click(lambda _: self._submit())
         self._recorded = gui.add_dropdown("Recorded", (NO_SWEEPS,), hint="sweeps stored by the backend, newest first")
         self._show = gui.add_button("Show curve", icon=viser.Icon.CHART_LINE)
         self._download = gui.add_button("Download CSV", icon=viser.Icon.FILE_DOWNLOAD)
@@ -87,8 +131,8 @@ class SweepsPanel:
         self._summaries: dict[str, SweepSummary] = {}
         self._shown_version = -1
         self._generation = -1
-        self._z_range = (0.0, 100.0)
         self._showing_recorded: str | None = None
+        self._finished: str | None = None  # a sweep that ended: its stored curve replaces the live one
 
     # --- starting a sweep ---
     def _submit(self) -> None:
@@ -125,6 +169,15 @@ class SweepsPanel:
             self._recorded.options = options
             self._recorded.value = keep or options[0]
         self._info.content = self._info_html()
+        finished = self._summaries.get(self._finished or "")
+        if finished is not None and finished.state != "running":  # listed with its verdict: stored to the end
+            self._finished = None
+            if finished.n_samples:
+                self._tab.background("Show curve", lambda: self._show_recorded(finished.sweep_id))
+
+    def sweep_finished(self, sweep_id: str) -> None:
+        """A sweep ended: once the backend lists it, its stored curve and metrics stay on the chart."""
+        self._finished = sweep_id
 
     def _selected(self) -> str | None:
         return self._ids.get(self._recorded.value)
@@ -153,8 +206,8 @@ class SweepsPanel:
 
         self._tab.background("Download CSV", download)
 
-    async def _show_recorded(self) -> None:
-        sweep_id = self._selected()
+    async def _show_recorded(self, sweep_id: str | None = None) -> None:
+        sweep_id = sweep_id or self._selected()
         if sweep_id is None:
             return
         text = (await self._tab.backend.sweep_csv(sweep_id)).decode()
@@ -164,16 +217,14 @@ class SweepsPanel:
         z, df = cols["z_m"], cols.get("delta_f_detrended_hz", cols["delta_f_hz"])
         x, a, r = approach_retract_curves(z, df, cols["branch"] == "retract")
         if x.size >= 2:
-            self._show_curve(x, a, r)
+            self._curve.show(x, a, r)
         self._showing_recorded = sweep_id
-        self._live_title.content = f'<div style="font-size:0.9em">Recorded {html.escape(sweep_id)} (detrended)</div>'
-
-    def _show_curve(self, z_nm: np.ndarray, approach: np.ndarray, retract: np.ndarray) -> None:
-        z_range = nice_range(z_nm)
-        if z_range != self._z_range:  # a new x range rebuilds the chart: only when the curve outgrew it
-            self._z_range = z_range
-            self.curve.scales = _z_scales(z_range)
-        self.curve.data = (z_nm, approach, retract)
+        self._curve.title.content = (
+            f'<div data-testid="curve-title" data-sweep="{html.escape(sweep_id)}" style="font-size:0.9em">'
+            f"Recorded {html.escape(sweep_id)} (detrended), {x.size} points</div>"
+        )
+        summary = self._summaries.get(sweep_id)
+        self._curve.metrics.content = metrics_html(summary) if summary is not None else ""
 
     # --- every tick ---
     def refresh(self) -> None:
@@ -185,17 +236,22 @@ class SweepsPanel:
         trace = self._tab.model.trace
         if trace.generation != self._generation:  # a new recording: back to the live curve
             self._generation, self._showing_recorded = trace.generation, None
+            self._curve.metrics.content = ""
         if self._showing_recorded is not None or trace.version == self._shown_version:
             return
         self._shown_version = trace.version
         x, a, r = trace.curves()
         if x.size >= 2:
-            self._show_curve(x, a, r)
-        self._live_title.content = (
+            self._curve.show(x, a, r)
+        self._curve.title.content = (
             f'<div data-testid="live-trace" data-n="{trace.n_samples}" style="font-size:0.9em">Live: '
             f"{html.escape(trace.label or 'no recording yet')}, {trace.n_samples} samples</div>"
         )
 
 
-def add_sweeps_panel(tab: Tab) -> SweepsPanel:
-    return SweepsPanel(tab)
+def add_force_curve(tab: Tab) -> ForceCurve:
+    return ForceCurve(tab)
+
+
+def add_sweeps_panel(tab: Tab, curve: ForceCurve) -> SweepsPanel:
+    return SweepsPanel(tab, curve)

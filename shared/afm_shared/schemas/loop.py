@@ -141,7 +141,10 @@ class LoopState(_Msg):
     coarse_position_m: float
     force_setpoint_hz: float
     contact_detected: bool
-    detection_z_m: float | None = None
+    detection_z_m: float | None = Field(default=None, description="fine-stage position of the landing's detection (m)")
+    threshold_z_m: float | None = Field(
+        default=None, description="fine-stage position where the landing reached the contact threshold (m)"
+    )
     last_switch: SwitchInfo | None = None
     last_fault: str | None = None
     sweep_id: str | None = None

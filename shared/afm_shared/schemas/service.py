@@ -197,7 +197,14 @@ class SweepSummary(_Msg):
     center_m: float | None
     n_samples: int
     message: str = ""
-    max_slope_hz_per_m: float | None = None
+    max_slope_hz_per_m: float | None = Field(default=None, description="steepest slope of the approach branch")
+    loop_area_hz_m: float | None = Field(
+        default=None, description="area between the approach and retract branches (the hysteresis of Fig. 19)"
+    )
+    margin_m: float | None = Field(
+        default=None,
+        description="simulated target only: the smallest true tip-sample gap less the touch gap (> 0: never touched)",
+    )
 
 
 class LeaseInfo(_Msg):

@@ -90,14 +90,16 @@ CHARTS_WIDTH_PX = 760
 def build_tab(tab: Tab) -> TabPanels:
     """The layout of one tab.
 
-    Left, the charts column: position, Delta-f, voltage and Delta-f(z), one
-    below the other. Right, the control panel: status and Retract on top,
-    then Live (controls, and the switch that shows the 3D view of the probe
-    between the two columns) / Sweeps / Designs.
+    Left, the control panel: status and Retract on top, then Live (controls,
+    and the switch that shows the 3D view of the probe between the two
+    columns) / Sweeps / Designs. Right, the charts column: position,
+    Delta-f, voltage and Delta-f(z), one below the other. viser stacks its
+    notifications at the top left, right of a left-docked column: over the
+    scene or the charts, never over a control an operator must reach.
     """
     gui = tab.gui
     gui.configure_theme(control_width="large", show_logo=False, show_share_button=False, brand_color=(28, 126, 214))
-    gui.main_panel.dock_right()
+    gui.main_panel.dock_left()
     status = add_status_panel(tab)
     login = add_login_panel(tab)
     add_retract_button(tab)
@@ -105,7 +107,7 @@ def build_tab(tab: Tab) -> TabPanels:
     with charts.add_tab("Charts", viser.Icon.CHART_LINE):
         plots = add_live_plots(tab)
         curve = add_force_curve(tab)
-    charts.dock_left()
+    charts.dock_right()
     charts.set_width(CHARTS_WIDTH_PX)
     tabs = gui.add_tab_group()
     with tabs.add_tab("Live", viser.Icon.ADJUSTMENTS):

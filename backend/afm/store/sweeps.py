@@ -193,9 +193,13 @@ class SweepRepository:
     def _overlay(self, rec: SweepRecord) -> SweepRecord:
         with self._faults_lock:
             fault = self._faults.get(rec.sweep_id)
-        if fault is None or rec.state != "running":
+        if fault is None:
             return rec
-        return replace(rec, state="failed", message=fault, summary={**rec.summary, "storage_fault": fault})
+        if rec.state == "running":
+            return replace(rec, state="failed", message=fault, summary={**rec.summary, "storage_fault": fault})
+        if "storage_fault" not in rec.summary:  # the verdict's own write may have failed on the same full disk
+            return replace(rec, summary={**rec.summary, "storage_fault": fault})
+        return rec
 
     def create(self, sweep_id: str, params: dict | BaseModel, design_id: str | None, model_desc: object) -> SweepRecord:
         """Register a sweep that starts recording now (state ``running``).

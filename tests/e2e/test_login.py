@@ -77,6 +77,7 @@ def test_a_fresh_tab_watches_and_operates_only_after_logging_in(safe_stack: Stac
     other = OperatorPage.open(browser, safe_stack.ui_url, new_tab=True)
     other.expect_logged_in(False)
     expect(other.button("Take control")).to_be_disabled()
+    other.page.close()  # two live pages in one headless browser share its renderer's time: one at a time from here
 
     # logging out releases control and turns the controls off
     ui.click("Log out")

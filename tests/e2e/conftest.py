@@ -292,11 +292,10 @@ def playwright_driver(chromium: Path):
         yield p
 
 
-@pytest.fixture
-def browser(playwright_driver, chromium: Path, tmp_path: Path, request: pytest.FixtureRequest):
-    """A fresh Chromium profile (its own --user-data-dir); pages of it are tabs of one browser."""
-    context = playwright_driver.chromium.launch_persistent_context(
-        str(tmp_path / "profile"),
+@contextlib.contextmanager
+def _chromium_context(driver, chromium: Path, profile: Path, request: pytest.FixtureRequest, label: str):
+    context = driver.chromium.launch_persistent_context(
+        str(profile),
         executable_path=str(chromium),
         headless=True,
         args=CHROMIUM_ARGS,
@@ -310,6 +309,26 @@ def browser(playwright_driver, chromium: Path, tmp_path: Path, request: pytest.F
             (ARTIFACTS / "failures").mkdir(parents=True, exist_ok=True)
             for i, page in enumerate(context.pages):
                 with contextlib.suppress(Exception):
-                    page.screenshot(path=str(ARTIFACTS / "failures" / f"{request.node.name}-tab{i}.png"))
+                    page.screenshot(path=str(ARTIFACTS / "failures" / f"{request.node.name}-{label}{i}.png"))
     finally:
         context.close()
+
+
+@pytest.fixture
+def browser(playwright_driver, chromium: Path, tmp_path: Path, request: pytest.FixtureRequest):
+    """A fresh Chromium profile (its own --user-data-dir); pages of it are tabs of one browser."""
+    with _chromium_context(playwright_driver, chromium, tmp_path / "profile", request, "tab") as context:
+        yield context
+
+
+@pytest.fixture
+def other_browser(playwright_driver, chromium: Path, tmp_path: Path, request: pytest.FixtureRequest):
+    """A second Chromium (its own process and profile): another operator's PC.
+
+    Two live pages of one headless browser share its compositor, which draws
+    in software here: on a loaded 2-core machine one page then stalls for
+    seconds (a notification came and went unseen). Tests whose second tab
+    need not be the same browser's use this one.
+    """
+    with _chromium_context(playwright_driver, chromium, tmp_path / "profile-2", request, "other") as context:
+        yield context

@@ -135,7 +135,7 @@ def dashboard(tmp_path):
         assert proc.stop() in (0, -15), proc.output()
 
 
-def test_the_dashboards_one_time_link_logs_in_one_tab_once(dashboard, browser):
+def test_the_dashboards_one_time_link_logs_in_one_tab_once(dashboard, browser, other_browser):
     proc, link, backend_url = dashboard
     assert "Other tabs watch until they log in" in proc.output()
     first = OperatorPage.open(browser, link)
@@ -144,7 +144,7 @@ def test_the_dashboards_one_time_link_logs_in_one_tab_once(dashboard, browser):
     first.take_control()
     assert httpx.get(f"{backend_url}/api/lease", timeout=10).json()["holder"] == first.tab_name
 
-    second = OperatorPage.open(browser, link, new_tab=True)  # the same link again: spent
+    second = OperatorPage.open(other_browser, link)  # the same link again, from elsewhere: spent
     second.expect_notification("Not done")
     expect(second.page.get_by_text("this login link was already used", exact=False).first).to_be_visible(timeout=UI_MS)
     second.expect_logged_in(False)

@@ -140,10 +140,10 @@ def test_a_sweep_runs_and_its_csv_downloads(safe_stack: Stack, browser, tmp_path
     assert info.value.suggested_filename == f"{sweeps[0]['sweep_id']}.csv"
 
 
-def test_a_viewer_tab_cannot_act_while_another_holds_control(safe_stack: Stack, browser):
+def test_a_viewer_tab_cannot_act_while_another_holds_control(safe_stack: Stack, browser, other_browser):
     operator = OperatorPage.open(browser, safe_stack.ui_url, token=safe_stack.token)
     operator.take_control()
-    viewer = OperatorPage.open(browser, safe_stack.ui_url, new_tab=True)  # not logged in: a viewer
+    viewer = OperatorPage.open(other_browser, safe_stack.ui_url)  # another PC, not logged in: a viewer
     assert viewer.tab_name != operator.tab_name
     expect(viewer.hook("lease")).to_have_attribute("data-holder", operator.tab_name)
     expect(viewer.hook("lease")).to_contain_text(f"control is held by {operator.tab_name}")

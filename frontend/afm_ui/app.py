@@ -164,9 +164,10 @@ class OperatorUI:
             return
         if binding != "used" and guard.links.claim(binding):
             panels.tab.background("Log in", lambda: panels.login.log_in(token, via="the one-time login link"))
-        elif binding == "used":
-            panels.tab.error(
-                "Log in: this login link was already used (it works once). Log in with the operator token."
+        elif binding == "used":  # on the loop, like every other change of a tab's panels
+            self.loop.call_soon_threadsafe(
+                panels.login.refuse,
+                "Log in: this login link was already used (it works once). Log in with the operator token.",
             )
 
     def _on_disconnect(self, client: viser.ClientHandle) -> None:

@@ -145,8 +145,8 @@ def test_the_dashboards_one_time_link_logs_in_one_tab_once(dashboard, browser, o
     assert httpx.get(f"{backend_url}/api/lease", timeout=10).json()["holder"] == first.tab_name
 
     second = OperatorPage.open(other_browser, link)  # the same link again, from elsewhere: spent
-    second.expect_notification("Not done")
-    expect(second.page.get_by_text("this login link was already used", exact=False).first).to_be_visible(timeout=UI_MS)
+    # said in the tab's login line, which stays (the notification closes by itself after 15 s)
+    expect(second.hook("login")).to_contain_text("this login link was already used", timeout=UI_MS)
     second.expect_logged_in(False)
     expect(second.button("Take control")).to_be_disabled()
     first.expect_logged_in()  # the first tab is unaffected

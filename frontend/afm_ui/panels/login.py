@@ -31,6 +31,13 @@ class LoginPanel:
         self._login.on_click(lambda _: self._submit())
         self._logout.on_click(lambda _: tab.control("Log out", self.log_out))
         self._busy = False
+        self._problem: str | None = None  # the last refused login, shown until one succeeds (a notification passes)
+
+    def refuse(self, message: str) -> None:
+        """A login this tab asked for was refused: say so in a notification and, until a login succeeds, here."""
+        self._problem = message
+        self._tab.error(message)
+        self.refresh()
 
     def _submit(self) -> None:
         token = self._token.value.strip()
@@ -48,13 +55,14 @@ class LoginPanel:
             await self._tab.backend.verify_token(session, token)
         except BackendError as exc:
             if exc.status in (401, 403):
-                self._tab.error("Log in: the backend refused this operator token. This tab stays a viewer.")
+                self.refuse("Log in: the backend refused this operator token. This tab stays a viewer.")
                 return
             raise BackendError(f"the token could not be checked: {exc}", exc.status) from None
         finally:
             self._busy = False
             self.refresh()
         session.token = token
+        self._problem = None
         self._tab.notify("Logged in", f"This tab may operate ({via}). Take control to start.", "green", 5.0)
         self.refresh()
 
@@ -79,9 +87,14 @@ class LoginPanel:
             text, colour = "Logged in: this tab may operate.", d.GREEN
         else:
             text, colour = "Viewer: log in with the operator token to operate (Retract needs no login).", d.GREY
+        problem = (
+            f'<div style="color:{d.RED}">{html.escape(self._problem)}</div>'
+            if self._problem is not None and not logged_in
+            else ""
+        )
         self._state.content = (
             f'<div data-testid="login" data-in="{int(logged_in)}" style="color:{colour};font-size:0.9em">'
-            f"{html.escape(text)}</div>"
+            f"{html.escape(text)}{problem}</div>"
         )
 
 

@@ -9,7 +9,9 @@ software-rendered 3D, as on the development machines). Targets:
   counted in the page at every animation frame.
 - click-to-backend-command latency < 100 ms: the browser's click on
   "Take control" (timestamped in the page, capture phase) to the backend
-  granting the lease to that tab (``GET /api/lease`` polled every ~2 ms).
+  granting the lease to that tab (the grant's time from ``GET /api/lease``:
+  ``expires_at - duration_s``, polled every 20 ms so that the measurement
+  does not load the machine it measures).
   Beside it, the click's delivery: how long the browser took from the
   click (Playwright's, through the browser's input path) to handing it to
   the page.
@@ -29,7 +31,6 @@ import json
 import os
 import re
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -41,25 +42,11 @@ from pathlib import Path
 import httpx
 from common import write
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository root: the e2e suite's browser set-up
+from tests.e2e.conftest import CHROMIUM_ARGS, free_port, install_chromium
+
 BIN = Path(sys.executable).parent
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
 TARGETS = {"update_rate_hz_min": 20.0, "click_latency_ms_max": 100.0, "frontend_rss_mb_max": 300.0}
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def start(args: list[str], ready: str, timeout_s: float = 90) -> subprocess.Popen:
@@ -221,7 +208,7 @@ def measure_condition(ctx, page, api: str, ui_pid: int, quick: bool, scene: bool
     cpu = (cpu_seconds(ui_pid) - cpu0) / span
     main_thread = (_task_seconds(cdp) - busy0) / span
     cdp.detach()
-    command, delivery = click_latencies(page, api, 4 if quick else (8 if scene else 20))
+    command, delivery = click_latencies(page, api, 4 if quick else (12 if scene else 20))
     return {
         "update_rate_hz": rate["updates"] / rate["seconds"],
         "browser_fps": rate["frames"] / rate["seconds"],
@@ -252,7 +239,7 @@ def measure(quick: bool) -> dict:
         with sync_playwright() as p:
             ctx = p.chromium.launch_persistent_context(
                 str(data / "profile"),
-                executable_path=CHROMIUM,
+                executable_path=str(install_chromium()),
                 headless=True,
                 args=CHROMIUM_ARGS,
                 viewport={"width": 1280, "height": 900},
@@ -320,8 +307,9 @@ def log_in(page, token: str) -> None:
 
 
 def click_latencies(page, api: str, runs: int) -> tuple[list[float], list[float]]:
-    """Click "Take control": ms from the page's click event to the backend granting the lease to the tab, and ms
-    the browser took to deliver the click (Playwright's click call, input through the browser, to its return)."""
+    """Click "Take control": ms from the page's click event to the backend granting the lease to the tab (both
+    wall clocks of this machine), and ms the browser took to deliver the click (Playwright's click call, input
+    through the browser, to its return)."""
     page.evaluate("() => document.addEventListener('click', () => { window.__benchClick = Date.now() / 1000; }, true)")
     name = re.search(r"this tab is (\S+?)\)", page.locator("[data-testid=lease]").inner_text())[1]
     command, delivery = [], []
@@ -338,10 +326,10 @@ def click_latencies(page, api: str, runs: int) -> tuple[list[float], list[float]
             t0 = time.monotonic()
             take.click(timeout=120_000)
             delivery.append((time.monotonic() - t0) * 1e3)
-            while client.get("/api/lease").json().get("holder") != name:
-                time.sleep(0.002)
-            seen = time.time()
-            command.append((seen - page.evaluate("() => window.__benchClick")) * 1e3)
+            while (info := client.get("/api/lease").json()).get("holder") != name:
+                time.sleep(0.02)  # gently: a tight poll would load the two cores the browser and UI need
+            granted = info["expires_at"] - info["duration_s"]  # the backend's own clock of the grant
+            command.append((granted - page.evaluate("() => window.__benchClick")) * 1e3)
     return command, delivery
 
 

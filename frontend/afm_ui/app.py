@@ -39,7 +39,7 @@ from .panels.controls import ControlsPanel, add_controls_panel, add_retract_butt
 from .panels.designs import DesignsPanel, add_designs_panel
 from .panels.live_plots import LivePlots, add_live_plots
 from .panels.login import LoginPanel, add_login_panel
-from .panels.probe_scene import ProbeScene, add_probe_scene, add_scene_toggle
+from .panels.probe_scene import SceneToggle, add_scene_toggle, configure_scene
 from .panels.status import StatusPanel, add_status_panel
 from .panels.sweeps import SweepsPanel, add_force_curve, add_sweeps_panel
 from .state import LiveView, LoopModel, notification_for
@@ -80,6 +80,7 @@ class TabPanels:
     plots: LivePlots
     sweeps: SweepsPanel
     designs: DesignsPanel
+    scene: SceneToggle
 
 
 #: width of the charts column (px): the science gets the main area, the 3D view what is left; the operator
@@ -112,12 +113,12 @@ def build_tab(tab: Tab) -> TabPanels:
     tabs = gui.add_tab_group()
     with tabs.add_tab("Live", viser.Icon.ADJUSTMENTS):
         controls = add_controls_panel(tab)
-        add_scene_toggle(gui)
+        scene = add_scene_toggle(tab)
     with tabs.add_tab("Sweeps", viser.Icon.WAVE_SINE):
         sweeps = add_sweeps_panel(tab, curve)
     with tabs.add_tab("Designs", viser.Icon.CPU):
         designs = add_designs_panel(tab)
-    return TabPanels(tab, status, login, controls, plots, sweeps, designs)
+    return TabPanels(tab, status, login, controls, plots, sweeps, designs, scene)
 
 
 class OperatorUI:
@@ -138,7 +139,7 @@ class OperatorUI:
         self.loop = loop
         self.model = LoopModel(config.window_s, config.telemetry_rate_hz)
         self.commands = Commands(loop)
-        self.scene: ProbeScene = add_probe_scene(server)
+        configure_scene(server)
         self.tabs: dict[int, TabPanels] = {}  # touched on the loop only
         self._lists_due = asyncio.Event()
         self._was_connected = False
@@ -260,9 +261,10 @@ class OperatorUI:
                 view = self.model.live_view(self.config.plot_points)
                 full = self.renders % every == 0
                 with self.server.atomic():  # plots and probe land in the browser in one frame
-                    self.scene.refresh(self.model, time.monotonic())
+                    now = time.monotonic()
                     for panels in tabs:
                         self._refresh_tab(panels, view, full=full)
+                        panels.scene.refresh(self.model, now)
                 self.renders += 1
             await asyncio.sleep(max(0.0, next_t - time.monotonic()))
             if next_t < time.monotonic() - 1.0:

@@ -72,6 +72,7 @@ def main() -> None:
             _shot(ui, "after-sweep")
             ui.show("Live")
             ui.page.get_by_label("Show 3D view", exact=True).click(timeout=120_000)
+            ui.page.mouse.move(700, 850)  # off the switch: its hint would cover the controls
             ui.page.wait_for_timeout(3000)
             _shot(ui, "3d-view")
             ctx.pages[0].close()

@@ -43,7 +43,7 @@ class LoginPanel:
         token = self._token.value.strip()
         self._token.value = ""  # off the screen and out of the GUI state at once
         if not token:
-            self._tab.error("Log in: type the operator token first.")
+            self.refuse("Log in: type the operator token first.")
             return
         self._busy = True
         self._tab.background("Log in", lambda: self.log_in(token))

@@ -11,12 +11,15 @@ region as a translucent layer above it. Position, region and sample all
 come from the loop state's :class:`afm_ui.state.TipView`, like the status
 line: the scene and the texts never disagree.
 
-The scene belongs to the server: every tab sees the same probe. Each tab
-shows it only when its operator asks (:class:`SceneToggle`): measured in
-headless Chromium with software WebGL (no GPU, as on the lab PCs), the
-visible scene made a click on the page take up to 11 s (25 s with the
-machine loaded) although the page's own thread was idle; without it, at
-most 0.3 s (0.8 s loaded). ``bench/bench_ui.py`` measures both.
+Each tab has its own scene, built only when its operator asks for it
+(:class:`SceneToggle`, off as a tab opens) and taken down when the view is
+hidden again. Without a GPU the browser draws WebGL in software, and a
+scene that is merely hidden by CSS still costs its shader compilation and
+a burst of renders at every change of the probe: measured with headless
+Chromium on the 2-core machine, one CPU-bound process beside it, a tab
+whose scene held the probe took 20-40 s to take its first clicks after
+opening (logging in), one without scene content 1-4 s
+(``bench/bench_ui.py`` measures clicks with the view hidden and shown).
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ import viser
 
 from .. import display as d
 from ..state import LoopModel, TipView
+from ..tab import Tab
 
 UNIT_M = 1e-6  # one scene unit per micrometre
 SAMPLE_SIZE = 3.0
@@ -52,26 +56,27 @@ _FLAT = {"cast_shadow": False, "receive_shadow": False}
 
 
 class ProbeScene:
-    """The shared 3D view, changed only when something visibly moved.
+    """One tab's 3D view, changed only when something visibly moved.
 
-    Each change of the scene makes every browser render continuously for a
+    Each change of the scene makes the browser render continuously for a
     moment (viser's settle window, 250 ms), in software on machines without
     a GPU, at the expense of the plots. So the probe moves only by more than
     ``deadband`` scene units (10 nm, twice the encoder's step), at most
     ``max_hz`` times a second, and its label changes only with it: a probe
     held still costs the browser nothing.
+
+    Parameters
+    ----------
+    scene : viser.SceneApi
+        The tab's scene (``client.scene``): other tabs never receive it.
     """
 
-    def __init__(self, server: viser.ViserServer, max_hz: float = 10.0, deadband: float = 0.01):
+    def __init__(self, scene: viser.SceneApi, max_hz: float = 10.0, deadband: float = 0.01):
         self._min_period, self._deadband = 1.0 / max_hz, deadband
         self._last_t = -1e9
         self._height: float | None = None
         self._shown_z = 0.0
-        scene = server.scene
-        scene.set_up_direction("+z")
-        server.initial_camera.position = (3.2, -3.6, 1.8)
-        server.initial_camera.look_at = (0.0, 0.0, 0.7)
-        scene.add_box(
+        self._sample = scene.add_box(
             "/sample",
             color=(150, 135, 120),
             dimensions=(SAMPLE_SIZE, SAMPLE_SIZE, 0.12),
@@ -90,14 +95,20 @@ class ProbeScene:
         self._sample_label = scene.add_label("/sample/label", "", position=(-SAMPLE_SIZE / 2, -SAMPLE_SIZE / 2, 0.1))
         self._probe = scene.add_frame("/probe", show_axes=False, position=(0, 0, 1.5))
         # tuning fork: two quartz prongs on a base, the tip glued under the front prong
-        scene.add_box("/probe/base", color=(70, 70, 80), dimensions=(0.9, 0.35, 0.35), position=(0.2, 0, 1.75), **_FLAT)
-        for name, x in (("front", 0.0), ("back", 0.4)):
+        fork = [
             scene.add_box(
-                f"/probe/prong_{name}",
-                color=(215, 220, 230),
-                dimensions=(0.16, 0.3, 1.35),
-                position=(x, 0, 1.0),
-                **_FLAT,
+                "/probe/base", color=(70, 70, 80), dimensions=(0.9, 0.35, 0.35), position=(0.2, 0, 1.75), **_FLAT
+            )
+        ]
+        for name, x in (("front", 0.0), ("back", 0.4)):
+            fork.append(
+                scene.add_box(
+                    f"/probe/prong_{name}",
+                    color=(215, 220, 230),
+                    dimensions=(0.16, 0.3, 1.35),
+                    position=(x, 0, 1.0),
+                    **_FLAT,
+                )
             )
         # the front prong ends at z = 0.325: the tip spans 0 (its apex, the frame's origin) to TIP_HEIGHT
         vertices, faces = _cone(0.08, TIP_HEIGHT)
@@ -105,6 +116,12 @@ class ProbeScene:
             "/probe/tip", vertices, faces, color=d.REGION_STYLE["free"][2], flat_shading=True, side="double", **_FLAT
         )
         self._label = scene.add_label("/probe/label", "", position=(0.35, 0.0, 0.2))
+        self._nodes = [self._sample, self._region, self._sample_label, self._probe, *fork, self._tip, self._label]
+
+    def remove(self) -> None:
+        """Take the scene out of the tab, children first."""
+        for handle in reversed(self._nodes):
+            handle.remove()
 
     def refresh(self, model: LoopModel, now: float) -> None:
         """Move and colour the probe (``now``: monotonic seconds); cheap when nothing changed."""
@@ -148,14 +165,26 @@ def tip_height(surface_m: float, z_m: float) -> float:
 HIDE_SCENE_CSS = "<style>canvas[data-engine]{display:none !important}</style>"
 
 
-class SceneToggle:
-    """A tab's "Show 3D view" switch: the scene is drawn in this tab only while it is on (off at first).
+def configure_scene(server: viser.ViserServer) -> None:
+    """What every tab's view shares: z up, and the camera a tab opens with (looking at the probe)."""
+    server.scene.set_up_direction("+z")
+    server.initial_camera.position = (3.2, -3.6, 1.8)
+    server.initial_camera.look_at = (0.0, 0.0, 0.7)
 
-    The page's CSS is the tab's own (an HTML element carrying a style), so
-    hiding the scene in one browser leaves every other tab as it is.
+
+class SceneToggle:
+    """A tab's "Show 3D view" switch: the tab has a scene only while it is on (off at first).
+
+    The switch only records the wish (viser calls it on a thread of its
+    own); :meth:`refresh`, on the UI's render loop, builds or removes the
+    tab's :class:`ProbeScene` to match and moves the probe, so the scene is
+    touched from one thread. The page's CSS that hides the empty canvas is
+    the tab's own (an HTML element carrying a style).
     """
 
-    def __init__(self, gui: viser.GuiApi):
+    def __init__(self, tab: Tab):
+        self._client_scene = tab.client.scene
+        gui = tab.gui
         self._style = gui.add_html(HIDE_SCENE_CSS)
         self.checkbox = gui.add_checkbox(
             "Show 3D view",
@@ -163,6 +192,7 @@ class SceneToggle:
             hint="the probe above the sample; without a GPU the browser draws it in software, which slows the page",
         )
         self.checkbox.on_update(lambda _: self._apply())
+        self.scene: ProbeScene | None = None
 
     @property
     def shown(self) -> bool:
@@ -171,10 +201,16 @@ class SceneToggle:
     def _apply(self) -> None:
         self._style.content = "" if self.checkbox.value else HIDE_SCENE_CSS
 
+    def refresh(self, model: LoopModel, now: float) -> None:
+        """Build or take down the tab's scene to match the switch, and move the probe if shown."""
+        if self.shown and self.scene is None:
+            self.scene = ProbeScene(self._client_scene)
+        elif not self.shown and self.scene is not None:
+            self.scene.remove()
+            self.scene = None
+        if self.scene is not None:
+            self.scene.refresh(model, now)
 
-def add_probe_scene(server: viser.ViserServer) -> ProbeScene:
-    return ProbeScene(server)
 
-
-def add_scene_toggle(gui: viser.GuiApi) -> SceneToggle:
-    return SceneToggle(gui)
+def add_scene_toggle(tab: Tab) -> SceneToggle:
+    return SceneToggle(tab)

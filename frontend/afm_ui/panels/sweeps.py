@@ -21,19 +21,28 @@ from pydantic import ValidationError
 from afm_shared.schemas import SweepRequest, SweepSummary
 
 from .. import display as d
-from ..state import approach_retract_curves, parse_sweep_csv
+from ..state import CONTACT_HZ, approach_retract_curves, parse_sweep_csv
 from ..tab import Tab
 
 _EMPTY = np.zeros(2)
 NO_SWEEPS = "(no sweeps recorded yet)"
 
 
-#: Delta-f range of the empty chart (Hz): the landing's levels, down to the crash limit, not uPlot's 0-100
-EMPTY_DF_RANGE_HZ = (-1.1, 0.2)
+def empty_df_range_hz(crash_delta_f_hz: float | None) -> tuple[float, float]:
+    """Delta-f range of the empty chart (Hz): the landing's levels down to the loop's crash limit, not uPlot's 0-100.
+
+    >>> empty_df_range_hz(-1.0)
+    (-1.1, 0.2)
+    >>> empty_df_range_hz(None)  # no loop state yet: down to the contact threshold
+    (-0.44, 0.2)
+    """
+    low = crash_delta_f_hz if crash_delta_f_hz is not None else CONTACT_HZ
+    return (round(1.1 * min(low, CONTACT_HZ), 6), 0.2)
 
 
-def _z_scales(z_range_nm: tuple[float, float], data: bool = True) -> dict:
-    y = up.Scale(auto=True) if data else up.Scale(auto=False, range=EMPTY_DF_RANGE_HZ)
+def _z_scales(z_range_nm: tuple[float, float], df_range_hz: tuple[float, float] | None = None) -> dict:
+    """Scales of the Delta-f(z) chart: ``df_range_hz`` fixed (the empty chart) or ``None`` to follow the curve."""
+    y = up.Scale(auto=True) if df_range_hz is None else up.Scale(auto=False, range=df_range_hz)
     return {"x": up.Scale(time=False, range=z_range_nm), "y": y}
 
 
@@ -70,6 +79,8 @@ class ForceCurve:
 
     def __init__(self, tab: Tab):
         gui = tab.gui
+        state = tab.model.state
+        crash_hz = state.limits.crash_delta_f_hz if state is not None else None
         self.title = gui.add_html("")
         self.chart = gui.add_uplot(
             data=(_EMPTY, _EMPTY, _EMPTY),
@@ -79,7 +90,7 @@ class ForceCurve:
                 up.Series(label="retract", stroke=d.ORANGE, width=1.5),
             ),
             title="Delta-f vs z",
-            scales=_z_scales((0.0, 1500.0), data=False),
+            scales=_z_scales((0.0, 1500.0), empty_df_range_hz(crash_hz)),
             axes=(up.Axis(label="z (nm)"), up.Axis(label="Delta-f (Hz)", size=60)),
             height=260,
         )

@@ -22,6 +22,10 @@ tab's 3D view hidden (as a tab opens) or shown ("Show 3D view"). Both
 targets must hold with the 3D view hidden, quiet and loaded.
 - frontend RSS < 300 MB: the UI process, sampled through the whole run.
 
+Then, what an operator meets first: fresh tabs (each its own browser) opened
+with one CPU-bound process beside them, seconds until the page is linked,
+until the clicks that log in and take control were delivered and acted on.
+
 Usage: ``python bench/bench_ui.py [--quick]``; writes ``bench/results/ui.json``.
 """
 
@@ -41,6 +45,8 @@ from pathlib import Path
 
 import httpx
 from common import write
+
+from afm.service.jobs import DESIGN_WORKER_NICENESS
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository root: the e2e suite's browser set-up
 from tests.e2e.conftest import CHROMIUM_ARGS, free_port, install_chromium
@@ -148,8 +154,8 @@ CONDITIONS = (("quiet", False), ("quiet", True), ("synthesis", False), ("synthes
 
 class SynthesisLoad:
     """Keeps a paper-preset synthesis running beside the UI (``afm design``, one after the other), as a control
-    engineer loads the machine. A process of its own: the tab holds the control lease, which a design job of
-    the service would need."""
+    engineer's design job loads the machine: at the priority the service gives its design workers (nice 10). A
+    process of its own: the tab holds the control lease, which a design job of the service would need."""
 
     def __init__(self, out: Path):
         self._args = [str(BIN / "afm"), "design", "--preset", "paper", "--out", str(out), "--quiet"]
@@ -161,7 +167,12 @@ class SynthesisLoad:
 
     def _run(self) -> None:
         while not self._stop.is_set():
-            self._proc = subprocess.Popen(self._args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            self._proc = subprocess.Popen(
+                self._args,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+                preexec_fn=lambda: os.nice(DESIGN_WORKER_NICENESS),
+            )
             self.jobs += 1
             while self._proc.poll() is None and not self._stop.wait(0.2):
                 pass
@@ -222,6 +233,38 @@ def measure_condition(ctx, page, api: str, ui_pid: int, quick: bool, scene: bool
     }
 
 
+def fresh_tabs(p, data: Path, url: str, token: str, tabs: int) -> dict:
+    """A tab opened with one CPU-bound process beside it (a test run, a CLI synthesis): seconds from opening
+    the page until the browser delivered the clicks that log in and take control, each tab a fresh browser."""
+    burner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    opened, logged_in, taken = [], [], []
+    try:
+        for i in range(tabs):
+            ctx = p.chromium.launch_persistent_context(
+                str(data / f"fresh-{i}"), executable_path=str(install_chromium()), headless=True, args=CHROMIUM_ARGS
+            )
+            ctx.set_default_timeout(120_000)
+            page = ctx.pages[0]
+            t0 = time.monotonic()
+            page.goto(url)
+            page.get_by_role("button", name="Take control", exact=True).wait_for()
+            page.locator("[data-testid=link][data-up='1']").wait_for()
+            opened.append(time.monotonic() - t0)
+            t0 = time.monotonic()
+            log_in(page, token)
+            logged_in.append(time.monotonic() - t0)
+            t0 = time.monotonic()
+            page.get_by_role("button", name="Take control", exact=True).click()
+            page.locator("[data-testid=lease][data-holder]:not([data-holder=''])").wait_for()
+            taken.append(time.monotonic() - t0)
+            page.get_by_role("button", name="Release control", exact=True).click()
+            page.locator("[data-testid=lease][data-holder='']").wait_for()
+            ctx.close()
+    finally:
+        burner.kill()
+    return {"tabs": tabs, "open_s": opened, "log_in_s": logged_in, "take_control_s": taken}
+
+
 def measure(quick: bool) -> dict:
     from playwright.sync_api import sync_playwright
 
@@ -234,7 +277,7 @@ def measure(quick: bool) -> dict:
     memory = Memory(ui.pid)
     api = f"http://127.0.0.1:{bport}"
     token = (data / "operator-token").read_text().strip()
-    conditions, jobs = {}, 0
+    conditions, jobs, fresh = {}, 0, {}
     try:
         with sync_playwright() as p:
             ctx = p.chromium.launch_persistent_context(
@@ -265,6 +308,8 @@ def measure(quick: bool) -> dict:
                     load.close()
                     jobs = load.jobs
             ctx.close()
+            fresh = fresh_tabs(p, data, f"http://127.0.0.1:{uport}", token, 2 if quick else 6)
+            print(f"  fresh tabs beside a CPU-bound process: {json.dumps(fresh)}", file=sys.stderr, flush=True)
     finally:
         rss = memory.close()
         stop(ui)
@@ -276,6 +321,7 @@ def measure(quick: bool) -> dict:
         "update_rate": {"rate_hz": default["update_rate_hz"], "browser_fps": default["browser_fps"]},
         "click_to_command_ms": default["click_to_command_ms"],
         "conditions": conditions,
+        "fresh_tabs_loaded": fresh,
         "synthesis_jobs_run": jobs,
         "frontend_rss_mb": rss,
         "telemetry_rate_hz": 1000,

@@ -100,6 +100,11 @@ def main() -> None:
             f"updates/s; click to backend command median {c['median']:.1f} ms, p95 {c['p95']:.1f} ms "
             f"({c['runs']} clicks); click delivery by the browser median {dl['median']:.0f} ms, max {dl['max']:.0f} ms"
         )
+    f = u["fresh_tabs_loaded"]
+    say(
+        f"- a fresh tab beside one CPU-bound process ({f['tabs']} tabs): open {max(f['open_s']):.1f} s, "
+        f"log in {max(f['log_in_s']):.1f} s, take control {max(f['take_control_s']):.1f} s at most"
+    )
     say(f"- UI process RSS peak {u['frontend_rss_mb']['peak_mb']:.0f} MB")
     text = "\n".join(out) + "\n"
     print(text, end="")

@@ -64,7 +64,7 @@ class UIConfig:
     window_s: float = 10.0
     render_hz: float = 30.0
     readout_hz: float = 5.0
-    plot_points: int = 1500  # per chart: more than one min/max pair per pixel column of the panel
+    plot_points: int = 800  # per chart: a min/max pair per 1-2 pixel columns of the charts column
     lists_period_s: float = 5.0
     hostname: str = field(default_factory=socket.gethostname)
 

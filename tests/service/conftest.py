@@ -176,15 +176,20 @@ def wait_job(client: httpx.Client, job_id: str, timeout_s: float = 120, until=TE
         time.sleep(0.05)
 
 
-def small_spec() -> dict:
-    """The paper spec with a tiny search budget: a complete design job in about a second of synthesis."""
+def small_spec(name: str = "small", maxiter: int = 1, popsize: int = 4, max_iterations: int = 1) -> dict:
+    """The paper spec with a small search budget (no H-infinity baseline): with the defaults a complete
+    design job in about a second of synthesis."""
     paper = load_preset("paper")
-    tiny = {"maxiter": 1, "popsize": 4}
+    budget = {"maxiter": maxiter, "popsize": popsize}
+
+    def reduced(c):
+        return c.model_copy(update={"max_iterations": max_iterations, "search": c.search.model_copy(update=budget)})
+
     return paper.model_copy(
         update={
-            "name": "small",
-            "c1": paper.c1.model_copy(update={"max_iterations": 1, "search": paper.c1.search.model_copy(update=tiny)}),
-            "c2": paper.c2.model_copy(update={"max_iterations": 1, "search": paper.c2.search.model_copy(update=tiny)}),
+            "name": name,
+            "c1": reduced(paper.c1),
+            "c2": reduced(paper.c2),
             "hinf": paper.hinf.model_copy(update={"enabled": False}),
             "analysis_steps": 400,
         }

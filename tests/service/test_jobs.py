@@ -101,15 +101,22 @@ def test_jobs_run_one_at_a_time_and_a_queued_one_can_be_cancelled(api):
     assert all(d["name"] != "second" for d in api.get("/api/designs").json())
 
 
-@pytest.mark.slow
-def test_paper_design_job_reports_increasing_progress_until_done(api):
-    job_id = api.post("/api/designs", json={"preset": "paper"}).json()["job_id"]
+def test_a_design_job_reports_its_search_progress_until_done(service, api):
+    # the paper's structure with a few search generations per iteration (the paper preset itself is
+    # synthesised and checked by tests/synthesis/test_cli.py; through the service it takes minutes while
+    # the suite loads the machine, its worker being at low priority)
+    reports = []
+    service.app.state.jobs.add_progress_listener(lambda *a: reports.append(a))
+    spec = small_spec("searching", maxiter=4, popsize=6, max_iterations=2)
+    job_id = api.post("/api/designs", json={"spec": spec}).json()["job_id"]
     seen = wait_job(api, job_id, timeout_s=300)
     assert seen[-1]["state"] == "done", seen[-1]
-    progress = [s["progress"] for s in seen if s["state"] == "running"]
-    assert progress == sorted(progress)
+    polled = [s["progress"] for s in seen if s["state"] == "running"]
+    assert polled == sorted(polled)
+    mine = [(progress, message) for jid, progress, message in reports if jid == job_id]
+    progress = [p for p, _ in mine]
+    assert progress == sorted(progress) and progress[-1] == 1.0
     assert len({p for p in progress if 0 < p < 1}) >= 5  # it moved while running, not only at the end
-    messages = {s["message"] for s in seen}
-    assert any("c2 iteration" in m for m in messages)
+    assert any("c1 iteration" in m for _, m in mine) and any("c2 iteration" in m for _, m in mine)
     d = next(d for d in api.get("/api/designs").json() if d["design_id"] == seen[-1]["result_id"])
-    assert (d["name"], d["meets_specs"], d["c1_order"], d["c2_order"]) == ("paper", True, 5, 5)
+    assert (d["name"], d["c1_order"], d["c2_order"]) == ("searching", 5, 5)

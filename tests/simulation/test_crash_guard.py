@@ -46,12 +46,17 @@ def with_scenario(name: str, **scenario) -> object:
     return parse_protocol(raw)
 
 
+#: samples per record: the margins come from the loop's own minimum of the true gap, sample by sample, so a
+#: tenth of the records gives the same figures (checked: equal margins at 1, 10 and 50) at a third of the time
+DECIMATION = 10
+
+
 def run_on(design, protocol, models, cfg, base_seed=1, max_time_s=120.0):
     """Run ``protocol`` on each model with its own noise seed; the summaries."""
     out = []
     for i, m in enumerate(models):
         run_cfg = cfg.model_copy(update={"seed": run_seed(base_seed, i)})
-        _, summary = run_protocol(design, protocol, m, run_cfg, max_time_s=max_time_s)
+        _, summary = run_protocol(design, protocol, m, run_cfg, max_time_s=max_time_s, decimation=DECIMATION)
         out.append(summary)
     return out
 
@@ -180,7 +185,7 @@ def test_protocol_iii_without_its_contact_exit_never_touches(paper_design, sim_d
     # the plan withdraws and extends again (its retry), three times, then gives up: retracted, in a fault
     proto = without_contact_exit("protocol-iii", initial_gap_m=3e-6)
     cfg = sim_default.model_copy(update={"seed": run_seed(3, index)})
-    res, s = run_protocol(paper_design, proto, grid_models[index], cfg, max_time_s=200)
+    res, s = run_protocol(paper_design, proto, grid_models[index], cfg, max_time_s=200, decimation=DECIMATION)
     print(f"Protocol III without contact exit, model {index}: {res.state}, margin {s['margin_m'] * 1e9:.2f} nm")
     assert not s["touched"] and s["margin_m"] > 0.5e-9
     # the guard held the tip on every try until the plan gave up (its bounded retry); or it tripped
@@ -191,7 +196,9 @@ def test_protocol_iii_without_its_contact_exit_never_touches(paper_design, sim_d
 @pytest.mark.slow
 def test_protocol_iii_from_300_um_lands_with_five_nanometres(paper_design, sim_default, grid_models):
     cfg = sim_default.model_copy(update={"seed": run_seed(5, 0)})
-    res, s = run_protocol(paper_design, load_protocol("protocol-iii"), grid_models[44], cfg, max_time_s=3000)
+    res, s = run_protocol(
+        paper_design, load_protocol("protocol-iii"), grid_models[44], cfg, max_time_s=3000, decimation=DECIMATION
+    )
     print(
         f"Protocol III from 300 um: {res.state} at t = {res.records[-1, kn.C_T]:.0f} s, "
         f"margin {s['margin_m'] * 1e9:.2f} nm"

@@ -42,6 +42,8 @@ ProgressListener = Callable[[str, float, str], None]
 
 #: seconds between two routine progress messages of the worker (milestones are always sent)
 PROGRESS_INTERVAL_S = 0.1
+#: design workers run this much below the service (nice): the live loop and the UI keep the CPU they need
+DESIGN_WORKER_NICENESS = 10
 
 
 class JobConflict(AFMError):
@@ -60,7 +62,7 @@ def design_worker(spec_json: str, conn: Connection, parent_pid: int) -> None:
     ``("failed", message)``.
     """
     die_with_parent(parent_pid)  # a killed service takes its worker along
-    os.nice(10)  # the service process (the live loop) must keep priority
+    os.nice(DESIGN_WORKER_NICENESS)  # the service process (the live loop) must keep priority
     last = 0.0
 
     def progress(fraction: float, message: str) -> None:

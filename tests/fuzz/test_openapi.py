@@ -269,7 +269,7 @@ def test_schemathesis_run_with_every_check_passes(tmp_path):
                 "--checks", "all", "--max-examples", "10", "--seed", "1", "--request-timeout", "30",
                 "-H", f"Authorization: Bearer {service.token}", "-H", "X-AFM-Client: schemathesis-cli",
             ],
-            capture_output=True, text=True, timeout=600,
+            capture_output=True, text=True, timeout=600, cwd=tmp_path,  # its cache (.schemathesis/) goes there
         )  # fmt: skip
     summary = run.stdout[run.stdout.rfind("SUMMARY") :]
     print(summary)

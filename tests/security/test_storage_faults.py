@@ -23,6 +23,7 @@ from afm.service.retract import write_audit
 from afm.store import Store
 from afm_ui.backend_client import parse_message
 from afm_ui.state import notification_for
+from tests.aio import run_in_own_loop
 from tests.security.conftest import small_filesystem
 from tests.service.conftest import serve_cli, wait_loop
 
@@ -268,13 +269,14 @@ def test_record_says_when_the_write_did_not_finish_in_time_and_the_retracts_wait
             ticker.cancel()
             return late, ticks
 
-        (state, note), ticks = asyncio.run(from_the_event_loop())
+        (state, note), ticks = run_in_own_loop(from_the_event_loop())
         assert state == "pending" and "not on disk yet" in note and ticks > 10  # the loop ran while it waited
         busy.set()
         writer.flush()
         # nothing was lost: both records went in once the writer was free again
         assert {e.kind for e in store.events.page(10, None, None)} >= {"retract", "land"}
-        assert asyncio.run(write_audit(hub, "selector", "selector on force", "alice", {}))[0] in ("written", "pending")
+        state, _ = run_in_own_loop(write_audit(hub, "selector", "selector on force", "alice", {}))
+        assert state in ("written", "pending")
         writer.flush()
         assert "selector" in {e.kind for e in store.events.page(10, None, None)}
     finally:

@@ -23,6 +23,10 @@ from afm.simulation.hysteresis import (
     virgin_secant,
 )
 
+# its tests share expensive runs (module fixtures, `shared`): one worker runs them in turn, the other
+# runs other tests meanwhile instead of waiting on the lock of a result being computed
+pytestmark = pytest.mark.xdist_group("sim-distinct-plants")
+
 GMIN, GMAX = 12.4e-9, 32.4e-9
 
 

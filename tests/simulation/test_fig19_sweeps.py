@@ -31,6 +31,10 @@ from afm.protocols.sweep import (
 )
 from afm_shared.schemas import SweepRequest
 
+# its tests share expensive runs (module fixtures, `shared`): one worker runs them in turn, the other
+# runs other tests meanwhile instead of waiting on the lock of a result being computed
+pytestmark = pytest.mark.xdist_group("sim-fig19-sweeps")
+
 SEEDS = (2, 3)
 
 

@@ -31,6 +31,10 @@ from afm.simulation import kernel as kn
 from afm.simulation.engine import Simulator
 from afm.synthesis.pid import RETUNE_FRACTION, local_slope
 
+# its tests share expensive runs (module fixtures, `shared`): one worker runs them in turn, the other
+# runs other tests meanwhile instead of waiting on the lock of a result being computed
+pytestmark = pytest.mark.xdist_group("sim-force-pid-meets-design")
+
 SP_LOW, SP_HIGH = -0.17, -0.30  # Hz
 HOLD_S = 1.0  # s at each setpoint
 OVERSHOOT_MAX = 0.05

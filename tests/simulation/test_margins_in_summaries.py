@@ -17,6 +17,10 @@ from afm.protocols.runs import run_protocol
 from afm.protocols.summary import SPREAD_KEYS, margins, spreads, summarize
 from afm.studies.robustness import ModelPoint, _analyse_chunk, report_markdown, summarize_set
 
+# its tests share expensive runs (module fixtures, `shared`): one worker runs them in turn, the other
+# runs other tests meanwhile instead of waiting on the lock of a result being computed
+pytestmark = pytest.mark.xdist_group("sim-margins-in-summaries")
+
 KEYS = ("min_true_gap_m", "touch_gap_m", "margin_m", "touched")
 
 

@@ -18,6 +18,10 @@ from afm.protocols.summary import phase_segments, step_metrics
 from afm.simulation import kernel as kn
 from afm.simulation.engine import Simulator
 
+# its tests share expensive runs (module fixtures, `shared`): one worker runs them in turn, the other
+# runs other tests meanwhile instead of waiting on the lock of a result being computed
+pytestmark = pytest.mark.xdist_group("sim-protocols")
+
 C1_SETTLING_S, C2_SETTLING_S = 0.150, 0.006  # paper Section VI-A; also the design's specs (checked below)
 
 

@@ -23,6 +23,10 @@ from afm.protocols.sweep import (
 from afm.simulation.config import CoarseCfg
 from afm_shared.schemas import SWEEP_CSV_COLUMNS, SweepRequest
 
+# its tests share expensive runs (module fixtures, `shared`): one worker runs them in turn, the other
+# runs other tests meanwhile instead of waiting on the lock of a result being computed
+pytestmark = pytest.mark.xdist_group("sim-sweeps")
+
 AMPLITUDE_M = 200e-9
 
 

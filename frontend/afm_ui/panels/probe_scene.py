@@ -16,10 +16,10 @@ Each tab has its own scene, built only when its operator asks for it
 hidden again. Without a GPU the browser draws WebGL in software, and a
 scene that is merely hidden by CSS still costs its shader compilation and
 a burst of renders at every change of the probe: measured with headless
-Chromium on the 2-core machine, one CPU-bound process beside it, a tab
-whose scene held the probe took 20-40 s to take its first clicks after
-opening (logging in), one without scene content 1-4 s
-(``bench/bench_ui.py`` measures clicks with the view hidden and shown).
+Chromium on the 2-core machine, one CPU-bound process beside it, six
+fresh tabs whose hidden scene held the probe took 5-40 s (four of them
+over 20 s) to log in; without scene content 1-3 s (``bench/bench_ui.py``
+measures fresh tabs, and clicks with the view hidden and shown).
 """
 
 from __future__ import annotations

@@ -71,6 +71,7 @@ def start(args: list[str], ready: str, timeout_s: float = 90) -> subprocess.Pope
     if not found.wait(timeout_s):
         proc.kill()
         raise RuntimeError(f"{args[0]} did not start:\n{''.join(seen[-30:])}")
+    proc.seen = seen  # its output so far, for a failed run's report
     return proc
 
 
@@ -310,6 +311,10 @@ def measure(quick: bool) -> dict:
             ctx.close()
             fresh = fresh_tabs(p, data, f"http://127.0.0.1:{uport}", token, 2 if quick else 6)
             print(f"  fresh tabs beside a CPU-bound process: {json.dumps(fresh)}", file=sys.stderr, flush=True)
+    except BaseException:  # what the UI and the backend said before it went wrong
+        for name, proc in (("UI", ui), ("backend", backend)):
+            print(f"--- {name} output (last 60 lines) ---\n{''.join(proc.seen[-60:])}", file=sys.stderr)
+        raise
     finally:
         rss = memory.close()
         stop(ui)

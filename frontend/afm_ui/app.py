@@ -177,11 +177,14 @@ class OperatorUI:
     # --- the loop ---
     def _add_tab(self, client_id: int, panels: TabPanels) -> None:
         self.tabs[client_id] = panels
+        log.info("tab %s opened (%d open)", panels.tab.name, len(self.tabs))
         self._refresh_tab(panels, self.model.live_view(self.config.plot_points), full=True)
         self._lists_due.set()
 
     def _drop_tab(self, client_id: int) -> None:
         panels = self.tabs.pop(client_id, None)
+        if panels is not None:
+            log.info("tab %s closed (%d open)", panels.tab.name, len(self.tabs))
         if panels is not None and self.model.lease_holder == panels.tab.name:
             # a closed tab must not keep the instrument locked for the lease's remaining time
             self.commands.now("Release control", lambda: self.backend.release_control(panels.tab.session), log.warning)

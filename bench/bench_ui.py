@@ -234,6 +234,13 @@ def measure_condition(ctx, page, api: str, ui_pid: int, quick: bool, scene: bool
     }
 
 
+def launch_browser(p, profile: Path, **options):
+    """Debian's Chromium, headless with the e2e suite's flags, on a profile of its own (a fresh browser)."""
+    return p.chromium.launch_persistent_context(
+        str(profile), executable_path=str(install_chromium()), headless=True, args=CHROMIUM_ARGS, **options
+    )
+
+
 def fresh_tabs(p, data: Path, url: str, token: str, tabs: int) -> dict:
     """A tab opened with one CPU-bound process beside it (a test run, a CLI synthesis): seconds from opening
     the page until the browser delivered the clicks that log in and take control, each tab a fresh browser."""
@@ -241,9 +248,7 @@ def fresh_tabs(p, data: Path, url: str, token: str, tabs: int) -> dict:
     opened, logged_in, taken = [], [], []
     try:
         for i in range(tabs):
-            ctx = p.chromium.launch_persistent_context(
-                str(data / f"fresh-{i}"), executable_path=str(install_chromium()), headless=True, args=CHROMIUM_ARGS
-            )
+            ctx = launch_browser(p, data / f"fresh-{i}")
             ctx.set_default_timeout(120_000)
             page = ctx.pages[0]
             t0 = time.monotonic()
@@ -281,13 +286,7 @@ def measure(quick: bool) -> dict:
     conditions, jobs, fresh = {}, 0, {}
     try:
         with sync_playwright() as p:
-            ctx = p.chromium.launch_persistent_context(
-                str(data / "profile"),
-                executable_path=str(install_chromium()),
-                headless=True,
-                args=CHROMIUM_ARGS,
-                viewport={"width": 1280, "height": 900},
-            )
+            ctx = launch_browser(p, data / "profile", viewport={"width": 1280, "height": 900})
             ctx.set_default_timeout(60_000)
             page = ctx.pages[0]
             page.goto(f"http://127.0.0.1:{uport}")

@@ -86,8 +86,6 @@ class TipView:
 
     Attributes
     ----------
-    mode : str
-        The loop's operator mode (``LoopState.mode``).
     z_m, delta_f_hz : float
         Fine-stage position and frequency shift of the state message.
     region : ForceRegion
@@ -101,7 +99,6 @@ class TipView:
         Whether the sample was felt (``surface_m`` is a measured point).
     """
 
-    mode: str
     z_m: float
     delta_f_hz: float
     region: ForceRegion
@@ -149,7 +146,6 @@ def tip_view(state: LoopState | None) -> TipView | None:
     else:
         surface, felt = state.limits.fine_travel_m, False
     return TipView(
-        mode=state.mode,
         z_m=state.z_m,
         delta_f_hz=state.delta_f_hz,
         region=force_region(state.delta_f_hz, state.limits),

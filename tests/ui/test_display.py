@@ -10,7 +10,7 @@ from afm_shared.schemas import SwitchInfo
 from afm_ui import display as d
 from afm_ui.display import length, region_label
 from afm_ui.panels.controls import landing_step, switch_html
-from afm_ui.panels.probe_scene import sample_text, tip_height
+from afm_ui.panels.probe_scene import probe_label, sample_text, tip_height
 from afm_ui.panels.status import lease_html, link_html, loop_html, tip_html
 from afm_ui.state import Connection, tip_view
 from afm_ui.tab import tab_name
@@ -147,7 +147,7 @@ def test_the_status_line_the_readouts_and_the_scene_say_the_same_about_the_tip(s
     st = loop_state(**changes)
     tip = tip_view(st)
     status = loop_html(st) + tip_html(tip)
-    label = f"z {length(st.z_m)} | {tip.where()}"  # the scene's probe label (ProbeScene.refresh)
+    label = probe_label(st.z_m, tip)  # the scene's probe label
     assert tip.region == region and phrase in tip.where()
     assert f'data-testid="tip" data-region="{region}"' in status and html.escape(tip.where()) in status
     assert phrase in label and region_label(region) in label

@@ -136,7 +136,7 @@ class ProbeScene:
             self._probe.position = (0.0, 0.0, height)
         # viser sends a property only when its value changed: these cost nothing while nothing moves
         self._tip.color = d.REGION_STYLE[region][2]
-        self._label.text = f"z {d.length(self._shown_z)} | {tip.where()}"
+        self._label.text = probe_label(self._shown_z, tip)
         if tip.detection_z_m is not None and tip.contact_z_m is not None:
             band = max(tip.contact_z_m - tip.detection_z_m, 0.0) / UNIT_M
             self._region.visible = True
@@ -145,6 +145,11 @@ class ProbeScene:
         else:
             self._region.visible = False
         self._sample_label.text = sample_text(tip)
+
+
+def probe_label(z_m: float, tip: TipView) -> str:
+    """The probe's label in the scene: the position it is drawn at, and the status line's phrase for the tip."""
+    return f"z {d.length(z_m)} | {tip.where()}"
 
 
 def sample_text(tip: TipView) -> str:

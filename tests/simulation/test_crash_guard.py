@@ -33,7 +33,7 @@ def without_contact_exit(name: str, **scenario) -> object:
     raw = json.loads(load_protocol(name).model_dump_json(exclude_none=True))
     for ph in raw["phases"]:
         ph["exits"] = [
-            e for e in ph["exits"] if not (e["when"]["signal"] == "delta_f_hz" and e["when"]["value"] < -0.2)
+            e for e in ph["exits"] if not (e["when"]["signal"].startswith("delta_f") and e["when"]["value"] < -0.2)
         ]
     raw["scenario"].update(scenario)
     raw["name"] = f"{name}-without-contact-exit"
@@ -238,7 +238,7 @@ def test_a_wrong_threshold_deeper_than_touching_is_no_danger(paper_design, sim_d
     raw = json.loads(load_protocol("protocol-ii").model_dump_json(exclude_none=True))
     for ph in raw["phases"]:
         for e in ph["exits"]:
-            if e["when"]["signal"] == "delta_f_hz" and e["when"]["value"] < -0.2:
+            if e["when"]["signal"].startswith("delta_f") and e["when"]["value"] < -0.2:
                 e["when"]["value"] = -3.0  # a typo: -3 Hz, beyond the curve's minimum
     proto = parse_protocol(raw)
     _, s = run_protocol(paper_design, proto, None, sim_default.model_copy(update={"seed": 5}), max_time_s=20)

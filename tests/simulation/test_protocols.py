@@ -17,6 +17,7 @@ from afm.protocols.runs import land, run_protocol
 from afm.protocols.summary import phase_segments, step_metrics
 from afm.simulation import kernel as kn
 from afm.simulation.engine import Simulator
+from afm.simulation.probe import load_probe
 
 # its tests share expensive runs (module fixtures, `shared`): one worker runs them in turn, the other
 # runs other tests meanwhile instead of waiting on the lock of a result being computed
@@ -171,6 +172,8 @@ def _protocol_ii_runs(design, config) -> list[dict]:
                 "message": summary["message"],
                 "events": [e["kind"] for e in res.events],
                 "min_df": float(r[:, kn.C_DF].min()),
+                # what the contact threshold reads: the measured Delta-f less the drift bound since the zero (t = 0)
+                "min_df_drift_bound": float((r[:, kn.C_DF] - load_probe().drift_hz_per_s * r[:, kn.C_T]).min()),
                 "min_gap": float(r[:, kn.C_GAP].min()),
                 "crash_flag": bool(np.any(r[:, kn.C_FLAGS].astype(int) & kn.F_CRASH)),
                 "saturated": summary["saturated"],
@@ -201,7 +204,7 @@ def test_protocol_ii_lands_on_every_model_without_crossing_the_crash_limit(proto
         assert r["n_rows"] == round(r["duration"] * sim_default.sample_rate_hz) + 1  # decimation 1: every sample
         ev = r["events"]
         assert ev.index("contact_detected") < ev.index("contact_threshold"), r["label"]
-        assert r["min_df"] <= probe.contact_threshold_hz  # it did reach the force region ...
+        assert r["min_df_drift_bound"] <= probe.contact_threshold_hz  # it did reach the force region ...
         assert r["min_df"] > probe.crash_limit_hz, r["label"]  # ... and never crossed the crash limit
         assert not r["crash_flag"]
         # the simulator's true gap (which the supervisor never sees): never into hard contact

@@ -28,7 +28,15 @@ from afm.model.actuator import format_validation_error
 
 PROTOCOL_FORMAT = "afm-protocol/1"
 Signal = Literal[
-    "z_m", "delta_f_hz", "time_in_phase_s", "time_s", "u_v", "z_ref_m", "coarse_position_m", "tracking_error_m"
+    "z_m",
+    "delta_f_hz",
+    "delta_f_drift_bound_hz",
+    "time_in_phase_s",
+    "time_s",
+    "u_v",
+    "z_ref_m",
+    "coarse_position_m",
+    "tracking_error_m",
 ]
 EventName = Literal["contact_detected", "contact_threshold", "not_found"]
 

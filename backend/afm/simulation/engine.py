@@ -48,6 +48,7 @@ SIGNALS = {
     "z_ref_m": kn.S_REF,
     "coarse_position_m": kn.S_COARSE,
     "tracking_error_m": kn.S_TRACK_ERR,
+    "delta_f_drift_bound_hz": kn.S_DF_DRIFT_BOUND,
 }
 MAX_EXITS = 16
 FAULT_KINDS = {

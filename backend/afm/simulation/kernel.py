@@ -119,7 +119,9 @@ GS_FREE, GS_FEELS, GS_FROZEN = 0, 1, 2
 # --- reference generator kinds ``refp[0]`` ---------------------------------
 R_HOLD, R_RAMP, R_SINE, R_GROWING_SINE = 0, 1, 2, 3
 # --- exit-condition signals -----------------------------------------------
-S_Z, S_DF, S_T_PHASE, S_T, S_U, S_REF, S_COARSE, S_TRACK_ERR = range(8)
+#: ``S_DF_DRIFT_BOUND``: the measured Delta-f less the most its drift can have moved it toward positive values since
+#: the last zero (the probe's drift rate x the time since): the deepest the Delta-f can be, read without the drift
+S_Z, S_DF, S_T_PHASE, S_T, S_U, S_REF, S_COARSE, S_TRACK_ERR, S_DF_DRIFT_BOUND = range(9)
 # --- recorded columns -------------------------------------------------------
 C_T, C_REF, C_Z, C_DF, C_U, C_CTRL, C_FLAGS, C_ZTRUE, C_GAP, C_PHASE, C_COARSE = range(11)
 N_COLS = 11
@@ -604,6 +606,8 @@ def run(
                     v = fs[REF]
                 elif sig == S_COARSE:
                     v = fs[COARSE]
+                elif sig == S_DF_DRIFT_BOUND:
+                    v = df - gfp[G_DRIFT_HZ_PER_S] * (t - fs[T_ZERO])
                 else:
                     v = abs(y - fs[REF])
                 holds = v <= ex_val[e] if ex_op[e] == 0 else v >= ex_val[e]

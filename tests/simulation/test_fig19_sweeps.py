@@ -182,7 +182,7 @@ def test_fig19_sweeps_span_the_range_and_reach_the_threshold_without_touching(fi
 @pytest.mark.slow
 def test_fig19_hysteresis_in_sigmas_at_5_rad_s_and_not_at_0_5(fig19):
     """Measured on seeds 2 and 3 (and 1): 1 um 4.4-5.6 sigma at 5 rad/s, 0.65-0.87 at 0.5; 200 nm 2.1-3.8 / 0.7-1.0;
-    150 nm 2.0-3.1 / 0.4-0.9. Only the 1 um range reaches 4 sigma with the 15.9 ms PLL lag (see the report)."""
+    150 nm 2.0-3.1 / 0.4-0.9. Only the 1 um range reaches 4 sigma with the 17.5 ms PLL lag (see the report and the next test)."""
     for seed in SEEDS:
         by = _by(fig19[seed]["doc"])
         for r in (1000, 200, 150):
@@ -190,6 +190,20 @@ def test_fig19_hysteresis_in_sigmas_at_5_rad_s_and_not_at_0_5(fig19):
             assert slow < 1.5, (seed, r, slow)  # within the noise at 0.5 rad/s
             assert fast > slow, (seed, r, fast, slow)
             assert fast >= (4.0 if r == 1000 else 1.5), (seed, r, fast)
+
+
+@pytest.mark.slow
+def test_fig19_hysteresis_at_5_rad_s_is_the_pll_lag(fig19):
+    """The separation is what the PLL's delay makes of the sweep's own slope and speed (2 |dDelta-f/dz| v lag):
+    measured (seed 1) 87 / 49 / 42 mHz against 100 / 50 / 58 mHz predicted for 1 um / 200 / 150 nm. The small
+    ranges cannot separate by more sigmas than the lag predicts (2.7-3.1), whatever the analysis."""
+    for seed in SEEDS:
+        for s in fig19[seed]["doc"]["sweeps"]:
+            pred, meas = s["lag_separation_hz"], s["separation_hz"]
+            if s["omega_rad_s"] == 5.0:
+                assert 0.5 * pred < meas < 1.5 * pred, (seed, s["range_m"], meas, pred)
+            else:  # ten times slower: the lag's share is below the noise, what is measured is the noise
+                assert s["lag_separation_sigma"] < 0.75, (seed, s["range_m"], s["lag_separation_sigma"])
 
 
 @pytest.mark.slow

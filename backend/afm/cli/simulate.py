@@ -287,7 +287,8 @@ def run_sweep_cmd(args) -> int:
             f"(range {req.peak_to_peak_m * 1e9:.0f} nm): {run.columns['time_s'].size} samples, steepest slope "
             f"{run.max_slope_hz_per_m:.3g} Hz/m, loop area {run.loop_area_hz_m:.3g} Hz m, branch separation "
             f"{h.separation_hz * 1e3:.1f} mHz = {h.separation_sigma:.2f} sigma of the {h.noise_std_hz * 1e3:.1f} mHz "
-            f"free-space noise; margin to touching {run.margin_m * 1e9:.2f} nm"
+            f"free-space noise (the PLL's lag predicts {h.lag_separation_hz * 1e3:.1f} mHz = "
+            f"{h.lag_separation_sigma:.2f} sigma); margin to touching {run.margin_m * 1e9:.2f} nm"
         )
     if args.out is not None and not args.paper_fig19:
         args.out.write_text(runs[0].text)
@@ -311,6 +312,8 @@ def run_sweep_cmd(args) -> int:
             "amplitude_m the sine amplitude A",
             "separation_definition": "largest approach - retract difference of the branch means in z bins of one "
             "detrended sweep, divided by the std of Delta-f about its branch means over the farthest 30 % of z",
+            "lag_separation_definition": "the separation a pure delay of the PLL's DC lag predicts: "
+            "2 |dDelta-f/dz| |v| lag, from the mean curve's slope and the mean speed per bin, largest over the same bins",
             "sweeps": entries,
         }
         (args.report / f"{name}.json").write_text(json.dumps(doc, indent=1, allow_nan=False))

@@ -350,6 +350,13 @@ class Hysteresis:
     farthest ``far_fraction`` of positions); ``separation_sigma`` their
     ratio. ``floor_hz`` is the scatter of the bin differences in free space,
     where the branches coincide: the statistic's own noise level.
+
+    ``lag_separation_hz`` is what a pure measurement delay ``lag_s`` would
+    give (when the sweep's speed is known): ``2 |dDelta-f/dz| |v| lag_s``, the
+    approach branch reading the curve ``v lag_s`` shallower and the retract
+    branch as much deeper, from the mean curve's slope and the mean speed in
+    each bin, largest over the same bins; ``lag_separation_sigma`` in the same
+    sigmas. It says how much hysteresis the PLL's lag can make on this sweep.
     """
 
     separation_hz: float
@@ -363,6 +370,8 @@ class Hysteresis:
     bin_centers_m: np.ndarray
     approach_mean_hz: np.ndarray
     retract_mean_hz: np.ndarray
+    lag_separation_hz: float = float("nan")
+    lag_separation_sigma: float = float("nan")
 
     def as_dict(self) -> dict[str, float | int]:
         return {
@@ -375,6 +384,8 @@ class Hysteresis:
             "mean_separation_hz": self.mean_separation_hz,
             "bin_width_m": self.bin_width_m,
             "n_bins": self.n_bins,
+            "lag_separation_hz": self.lag_separation_hz,
+            "lag_separation_sigma": self.lag_separation_sigma,
         }
 
 
@@ -404,6 +415,8 @@ def hysteresis(
     far_fraction: float = 0.3,
     n_bins: int | None = None,
     force_level_hz: float | None = None,
+    speed_m_per_s: np.ndarray | None = None,
+    lag_s: float | None = None,
 ) -> Hysteresis:
     """Branch separation of one (detrended) sweep in sigmas of its own free-space noise.
 
@@ -415,6 +428,8 @@ def hysteresis(
     below that level: in free space the curve is flat, a lag separates
     nothing there, and the largest of tens of free-space bin differences
     would only measure the noise (1.3-1.7 sigma on a 1 um, 0.5 rad/s sweep).
+    With ``speed_m_per_s`` (the reference's speed at each sample) and
+    ``lag_s`` (the PLL's delay) it also gives the separation that lag predicts.
     """
     z, df, branch = np.asarray(z, float), np.asarray(df, float), np.asarray(branch, int)
     if z.size < 100:
@@ -443,6 +458,16 @@ def hysteresis(
             search = region
     k = int(np.nanargmax(np.where(search, diff, -np.inf)))
     sep = float(diff[k])
+    lag_sep = float("nan")
+    if speed_m_per_s is not None and lag_s is not None:
+        v = np.abs(np.asarray(speed_m_per_s, float))
+        c = np.bincount(idx, minlength=n_bins)
+        v_bin = np.bincount(idx, weights=v, minlength=n_bins) / np.maximum(c, 1)
+        slope = np.gradient(0.5 * (app + ret), mids)
+        pred = 2.0 * np.abs(slope) * v_bin * lag_s
+        pred_ok = search & np.isfinite(pred)
+        if pred_ok.any():
+            lag_sep = float(np.max(pred[pred_ok]))
     return Hysteresis(
         separation_hz=sep,
         separation_z_m=float(mids[k]),
@@ -455,6 +480,8 @@ def hysteresis(
         bin_centers_m=mids,
         approach_mean_hz=app,
         retract_mean_hz=ret,
+        lag_separation_hz=lag_sep,
+        lag_separation_sigma=lag_sep / noise if noise > 0 else float("nan"),
     )
 
 
@@ -556,7 +583,14 @@ def run_sweep(sim, req: SweepRequest, threshold_z_m: float | None, detection_z_m
     app = cols["branch"] == APPROACH
     slopes = piecewise_slopes(cols["z_m"][app], cols["delta_f_detrended_hz"][app])
     area = loop_area(cols["z_m"], cols["delta_f_detrended_hz"], cols["branch"])
-    hyst = hysteresis(cols["z_m"], cols["delta_f_detrended_hz"], cols["branch"], force_level_hz=probe.detection_hz)
+    hyst = hysteresis(
+        cols["z_m"],
+        cols["delta_f_detrended_hz"],
+        cols["branch"],
+        force_level_hz=probe.detection_hz,
+        speed_m_per_s=np.gradient(cols["z_ref_m"], cols["time_s"]),
+        lag_s=float(probe.pll_time_constant_s),
+    )
 
     meta: dict[str, object] = {
         "design": sim.design.name,
@@ -584,6 +618,7 @@ def run_sweep(sim, req: SweepRequest, threshold_z_m: float | None, detection_z_m
         "separation_hz": hyst.separation_hz,
         "noise_std_hz": hyst.noise_std_hz,
         "separation_sigma": hyst.separation_sigma,
+        "lag_separation_hz": hyst.lag_separation_hz,
         "source": "simulation (afm sweep)",
     }
     return SweepRun(
@@ -667,7 +702,10 @@ def fig19_figure(runs: list[SweepRun], path, level_hz: float = -0.4) -> None:
             color = _FIG19_COLORS.get(rng)
             shift = ref - threshold_point_z(h, level_hz)
             z = (h.bin_centers_m + shift) * 1e6
-            lbl = f"{rng * 1e9:.0f} nm range: {h.separation_sigma:.1f} sigma ({h.separation_hz * 1e3:.0f} mHz)"
+            lbl = (
+                f"{rng * 1e9:.0f} nm range: {h.separation_sigma:.1f} sigma ({h.separation_hz * 1e3:.0f} mHz; "
+                f"PLL lag: {h.lag_separation_sigma:.1f})"
+            )
             (line,) = ax.plot(z, h.approach_mean_hz, "-", color=color, lw=1.3, label=lbl)
             ax.plot(z, h.retract_mean_hz, "--", color=line.get_color(), lw=1.3)
         ax.axhline(level_hz, color="0.5", lw=0.8, ls=":")

@@ -24,6 +24,7 @@ from afm.simulation.engine import Simulator
 from afm.simulation.guard import CrashGuard, delta_f_estimator
 from afm.simulation.pll import pll_discrete
 from afm.simulation.probe import curve_landmarks, delta_f_table, load_probe
+from tests.parallel import map_runs
 
 pytestmark = pytest.mark.xdist_group("crash-guard")
 
@@ -53,12 +54,12 @@ DECIMATION = 10
 
 def run_on(design, protocol, models, cfg, base_seed=1, max_time_s=120.0):
     """Run ``protocol`` on each model with its own noise seed; the summaries."""
-    out = []
-    for i, m in enumerate(models):
+
+    def one(i, model):
         run_cfg = cfg.model_copy(update={"seed": run_seed(base_seed, i)})
-        _, summary = run_protocol(design, protocol, m, run_cfg, max_time_s=max_time_s, decimation=DECIMATION)
-        out.append(summary)
-    return out
+        return run_protocol(design, protocol, model, run_cfg, max_time_s=max_time_s, decimation=DECIMATION)[1]
+
+    return map_runs(one, models)
 
 
 def margins_nm(summaries) -> np.ndarray:
@@ -172,10 +173,10 @@ def test_the_normal_landing_keeps_its_margin_on_the_90_grid_models(shared, paper
         f"Protocol II landing, 90 grid models: margin min {m.min():.2f} median {np.median(m):.2f} max {m.max():.2f} nm"
     )
     assert all(s["final_state"] == "done" for s in summaries)
-    # issue 9's target is 5 nm on every run; measured: median 7.0 nm, 5 nm or more on all but one or two models,
-    # the lowest 3.96 nm (the 8.6 nm static margin less the PLL lag at 61 nm/s, controller 2's +-1.5 nm dither
-    # on the 5 nm encoder and the noise): what is asserted is what holds, the rest is in the closing note
-    assert np.mean(m >= 5.0) >= 0.95 and m.min() >= 3.5 and np.median(m) >= 6.0
+    # 5 nm on every run (issue 9); measured 5.70 / 7.30 nm min / median: the 8.6 nm static margin less the PLL lag at
+    # 61 nm/s, controller 2's +-1.5 nm dither on the 5 nm encoder and the noise. Read without the drift bound, the
+    # threshold met on the sine's second excursion (16 s after the zero) left 3.96 nm on model 8
+    assert m.min() >= 5.0 and np.median(m) >= 6.0
 
 
 @pytest.mark.slow
@@ -203,9 +204,8 @@ def test_protocol_iii_from_300_um_lands_with_five_nanometres(paper_design, sim_d
         f"Protocol III from 300 um: {res.state} at t = {res.records[-1, kn.C_T]:.0f} s, "
         f"margin {s['margin_m'] * 1e9:.2f} nm"
     )
-    # 5.0 nm measured (seed run_seed(5, 0)): 8.6 nm static margin, less the PLL lag at the final approach speed
-    # (1.1 nm), controller 2's +-1.5 nm dither on the 5 nm encoder and the noise; held here to 4.5 nm
-    assert res.state == "done" and s["margin_m"] >= 4.5e-9
+    # 8.51 nm measured (seed run_seed(5, 0)); 5.0 nm before the contact threshold read the drift bound
+    assert res.state == "done" and s["margin_m"] >= 5e-9
 
 
 def test_a_reference_ramped_past_the_sample_at_full_speed_never_touches(paper_design, sim_default):

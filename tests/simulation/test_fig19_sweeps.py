@@ -182,7 +182,7 @@ def test_fig19_sweeps_span_the_range_and_reach_the_threshold_without_touching(fi
 @pytest.mark.slow
 def test_fig19_hysteresis_in_sigmas_at_5_rad_s_and_not_at_0_5(fig19):
     """Measured on seeds 2 and 3 (and 1): 1 um 4.4-5.6 sigma at 5 rad/s, 0.65-0.87 at 0.5; 200 nm 2.1-3.8 / 0.7-1.0;
-    150 nm 2.0-3.1 / 0.4-0.9. Only the 1 um range reaches 4 sigma with the 17.5 ms PLL lag (see the report and the next test)."""
+    150 nm 2.0-3.1 / 0.4-0.9. Only the 1 um range reaches 4 sigma with the 17.5 ms PLL lag (the next test)."""
     for seed in SEEDS:
         by = _by(fig19[seed]["doc"])
         for r in (1000, 200, 150):

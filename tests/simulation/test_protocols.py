@@ -18,6 +18,7 @@ from afm.protocols.summary import phase_segments, step_metrics
 from afm.simulation import kernel as kn
 from afm.simulation.engine import Simulator
 from afm.simulation.probe import load_probe
+from tests.parallel import map_runs
 
 # its tests share expensive runs (module fixtures, `shared`): one worker runs them in turn, the other
 # runs other tests meanwhile instead of waiting on the lock of a result being computed
@@ -45,8 +46,7 @@ def _vibration(r: np.ndarray, a: int, b: int, t0: float, t1: float) -> float:
 
 
 def _protocol_i_runs(design, protocol, config, compensators: bool) -> list[dict]:
-    out = []
-    for model in models_from_doc(design):
+    def one(_, model):
         res, summary = run_protocol(design, protocol, model, config, compensators=compensators)
         phases = {p["phase"]: p for p in summary["phases"]}
         row = {
@@ -62,8 +62,9 @@ def _protocol_i_runs(design, protocol, config, compensators: bool) -> list[dict]
         seg = _segment(res, "c2_sine")
         if compensators and seg is not None:
             row["c2_vibration_m"] = _vibration(res.records, *seg, C2_SETTLING_S, 3 * C2_SETTLING_S)
-        out.append(row)
-    return out
+        return row
+
+    return map_runs(one, models_from_doc(design))
 
 
 @pytest.fixture(scope="module")
@@ -161,28 +162,26 @@ def test_the_switch_to_controller_2_alone_has_no_overshoot_and_no_vibration(prot
 
 
 def _protocol_ii_runs(design, config) -> list[dict]:
-    out = []
-    for model in models_from_doc(design):
+    def one(_, model):
         res, summary = run_protocol(design, load_protocol("protocol-ii"), model, config)
         r = res.records
-        out.append(
-            {
-                "label": model.label(),
-                "state": summary["final_state"],
-                "message": summary["message"],
-                "events": [e["kind"] for e in res.events],
-                "min_df": float(r[:, kn.C_DF].min()),
-                # what the contact threshold reads: the measured Delta-f less the drift bound since the zero (t = 0)
-                "min_df_drift_bound": float((r[:, kn.C_DF] - load_probe().drift_hz_per_s * r[:, kn.C_T]).min()),
-                "min_gap": float(r[:, kn.C_GAP].min()),
-                "crash_flag": bool(np.any(r[:, kn.C_FLAGS].astype(int) & kn.F_CRASH)),
-                "saturated": summary["saturated"],
-                "max_jump": summary["max_switch_jump_v"],
-                "n_rows": r.shape[0],
-                "duration": summary["duration_s"],
-            }
-        )
-    return out
+        return {
+            "label": model.label(),
+            "state": summary["final_state"],
+            "message": summary["message"],
+            "events": [e["kind"] for e in res.events],
+            "min_df": float(r[:, kn.C_DF].min()),
+            # what the contact threshold reads: the measured Delta-f less the drift bound since the zero (t = 0)
+            "min_df_drift_bound": float((r[:, kn.C_DF] - load_probe().drift_hz_per_s * r[:, kn.C_T]).min()),
+            "min_gap": float(r[:, kn.C_GAP].min()),
+            "crash_flag": bool(np.any(r[:, kn.C_FLAGS].astype(int) & kn.F_CRASH)),
+            "saturated": summary["saturated"],
+            "max_jump": summary["max_switch_jump_v"],
+            "n_rows": r.shape[0],
+            "duration": summary["duration_s"],
+        }
+
+    return map_runs(one, models_from_doc(design))
 
 
 @pytest.fixture(scope="module")

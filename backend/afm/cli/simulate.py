@@ -313,7 +313,7 @@ def run_sweep_cmd(args) -> int:
             "separation_definition": "largest approach - retract difference of the branch means in z bins of one "
             "detrended sweep, divided by the std of Delta-f about its branch means over the farthest 30 % of z",
             "lag_separation_definition": "the separation a pure delay of the PLL's DC lag predicts: "
-            "2 |dDelta-f/dz| |v| lag, from the mean curve's slope and the mean speed per bin, largest over the same bins",
+            "2 |dDelta-f/dz| |v| lag, from the mean curve's slope and mean speed per bin, largest over those bins",
             "sweeps": entries,
         }
         (args.report / f"{name}.json").write_text(json.dumps(doc, indent=1, allow_nan=False))

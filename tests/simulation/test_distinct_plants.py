@@ -22,6 +22,7 @@ from afm.simulation.hysteresis import (
     static_curve,
     virgin_secant,
 )
+from tests.parallel import map_runs
 
 # its tests share expensive runs (module fixtures, `shared`): one worker runs them in turn, the other
 # runs other tests meanwhile instead of waiting on the lock of a result being computed
@@ -55,20 +56,19 @@ def grid(paper_design):
 def approaches(paper_design, sim_default, grid, shared):
     """The approach of Protocol II on the 90 grid models, every effect on, run i with the seed of index i."""
 
+    proto = _approach_only()
+
+    def one(i, m):
+        res, s = run_protocol(paper_design, proto, m, config_for_run(sim_default, i), decimation=1000)
+        return {
+            "gain": m.static_gain_m_per_v,
+            "detection_s": s["detection_time_s"],
+            "state": s["final_state"],
+            "peak_u_v": float(res.records[:, kn.C_U].max()),
+        }
+
     def compute():
-        proto = _approach_only()
-        out = []
-        for i, m in enumerate(grid):
-            res, s = run_protocol(paper_design, proto, m, config_for_run(sim_default, i), decimation=1000)
-            out.append(
-                {
-                    "gain": m.static_gain_m_per_v,
-                    "detection_s": s["detection_time_s"],
-                    "state": s["final_state"],
-                    "peak_u_v": float(res.records[:, kn.C_U].max()),
-                }
-            )
-        return out
+        return map_runs(one, grid)
 
     return shared.get("approach-grid-seeded", compute)
 

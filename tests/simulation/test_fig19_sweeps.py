@@ -30,6 +30,7 @@ from afm.protocols.sweep import (
     sweep_protocol,
 )
 from afm_shared.schemas import SweepRequest
+from tests.parallel import map_runs
 
 # its tests share expensive runs (module fixtures, `shared`): one worker runs them in turn, the other
 # runs other tests meanwhile instead of waiting on the lock of a result being computed
@@ -128,16 +129,16 @@ def test_hysteresis_is_the_branch_separation_in_sigmas_of_the_free_space_noise()
 
 @pytest.fixture(scope="module")
 def fig19(tmp_path_factory, shared):
+    def one(_, seed):  # one CLI process per seed, side by side
+        d = tmp_path_factory.mktemp(f"fig19-{seed}")
+        r = afm("sweep", "--paper-fig19", "--seed", seed, "--report", d)
+        assert r.returncode == 0, r.stderr
+        doc = json.loads((d / "fig19.json").read_text())
+        csvs = {s["csv"]: (d / s["csv"]).read_text() for s in doc["sweeps"]}
+        return {"doc": doc, "png": (d / "fig19.png").stat().st_size, "csvs": csvs, "stdout": r.stdout}
+
     def run():
-        out = {}
-        for seed in SEEDS:
-            d = tmp_path_factory.mktemp(f"fig19-{seed}")
-            r = afm("sweep", "--paper-fig19", "--seed", seed, "--report", d)
-            assert r.returncode == 0, r.stderr
-            doc = json.loads((d / "fig19.json").read_text())
-            csvs = {s["csv"]: (d / s["csv"]).read_text() for s in doc["sweeps"]}
-            out[seed] = {"doc": doc, "png": (d / "fig19.png").stat().st_size, "csvs": csvs, "stdout": r.stdout}
-        return out
+        return dict(zip(SEEDS, map_runs(one, SEEDS), strict=True))
 
     return shared.get("fig19-sweeps", run)
 

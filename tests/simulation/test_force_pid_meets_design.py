@@ -30,6 +30,7 @@ from afm.protocols.supervisor import Supervisor
 from afm.simulation import kernel as kn
 from afm.simulation.engine import Simulator
 from afm.synthesis.pid import RETUNE_FRACTION, local_slope
+from tests.parallel import map_runs
 
 # its tests share expensive runs (module fixtures, `shared`): one worker runs them in turn, the other
 # runs other tests meanwhile instead of waiting on the lock of a result being computed
@@ -189,12 +190,12 @@ def test_setpoint_steps_meet_the_design_on_the_nominal_model_with_every_effect(n
 def grid_runs(paper_design, sim_default, grid, shared):
     cfg = sim_default.model_copy(update={"probe": sim_default.probe.model_copy(update={"noise": False})})
 
+    def one(i, m):
+        run = land_and_step(paper_design, m, cfg.model_copy(update={"seed": i + 1}), n_cycles=1, settle_s=1.0)
+        return {"label": m.label(), "jump": reference_jump_at_switch(run["entry"]), **responses(run)}
+
     def compute():
-        out = []
-        for i, m in enumerate(grid.models):
-            run = land_and_step(paper_design, m, cfg.model_copy(update={"seed": i + 1}), n_cycles=1, settle_s=1.0)
-            out.append({"label": m.label(), "jump": reference_jump_at_switch(run["entry"]), **responses(run)})
-        return out
+        return map_runs(one, grid.models)
 
     return shared.get("force-pid-grid", compute)
 

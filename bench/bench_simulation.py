@@ -10,11 +10,11 @@ import numpy as np
 from common import timed, write
 
 from afm.design import controller_from_doc, load_design, model_from_doc, models_from_doc
+from afm.model.controller import closed_loop
 from afm.protocols import load_protocol
 from afm.protocols.runs import run_protocol
 from afm.simulation.config import load_sim_config
 from afm.simulation.engine import Simulator
-from afm.synthesis.esa import closed_loop
 
 
 def fma_rate() -> float:

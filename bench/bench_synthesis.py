@@ -13,7 +13,7 @@ from common import timed, write
 
 from afm.analysis import step_analysis
 from afm.design import controller_from_doc, load_design, load_preset, models_from_doc, run_design
-from afm.synthesis.esa import closed_loop
+from afm.model.controller import closed_loop
 
 
 def python_control_analysis(grid, ctl) -> list[dict]:

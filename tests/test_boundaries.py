@@ -1,4 +1,4 @@
-"""Architecture rules that a test can hold: the UI never imports the backend."""
+"""Architecture rules that a test can hold: the UI never imports the backend, the numerical floors import downward."""
 
 import ast
 from pathlib import Path
@@ -30,3 +30,16 @@ def test_shared_imports_neither_side():
 def test_the_boundary_check_sees_a_violation(tmp_path):
     (tmp_path / "x.py").write_text("from afm.model import load_actuator\n")
     assert _imports(tmp_path) == [(tmp_path / "x.py", "afm.model")]
+
+
+def test_the_numerical_floors_import_only_downward():
+    # model <- analysis <- synthesis: the controller every synthesis produces lives in model/, so an analysis
+    # never reaches up into synthesis for it
+    below = {"model": {"analysis", "synthesis", "design"}, "analysis": {"synthesis", "design"}}
+    for floor, above in below.items():
+        bad = [
+            (p, m)
+            for p, m in _imports(ROOT / "backend" / "afm" / floor)
+            if m.split(".")[:2] in (["afm", a] for a in above)
+        ]
+        assert not bad, f"afm.{floor} imports a floor above it: {bad}"

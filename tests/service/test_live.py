@@ -23,8 +23,12 @@ from tests.service.conftest import serve_cli, wait_loop
 pytestmark = [pytest.mark.xdist_group("live"), pytest.mark.slow]
 
 
-async def collect(url: str, seconds: float, rate_hz: float = 1000.0, action=None) -> list[dict]:
-    """Every message of /ws/telemetry for ``seconds`` (optionally doing ``action()`` once connected)."""
+async def collect(url: str, seconds: float, rate_hz: float = 1000.0, action=None, until=None) -> list[dict]:
+    """Every message of /ws/telemetry for ``seconds`` (optionally doing ``action()`` once connected).
+
+    With ``until`` (a predicate on a message) it stops one second after the first message that satisfies it:
+    the frames that follow it are kept, the rest of the time is not waited for.
+    """
     out = []
     async with websockets.connect(
         url.replace("http", "ws") + f"/ws/telemetry?rate_hz={rate_hz}", compression=None
@@ -38,6 +42,8 @@ async def collect(url: str, seconds: float, rate_hz: float = 1000.0, action=None
                 out.append(json.loads(await asyncio.wait_for(ws.recv(), timeout=end - time.monotonic())))
             except TimeoutError:
                 break
+            if until is not None and until(out[-1]):
+                end, until = min(end, time.monotonic() + 1.0), None
     return out
 
 
@@ -78,7 +84,12 @@ def test_control_without_the_token_is_refused(service):
 
 def test_landing_reaches_the_contact_region_with_its_events(service, op):
     msgs = run_in_own_loop(
-        collect(service.url, 25.0, action=lambda: op.post("/api/loop/land", json={}).raise_for_status())
+        collect(
+            service.url,
+            25.0,
+            action=lambda: op.post("/api/loop/land", json={}).raise_for_status(),
+            until=lambda m: m.get("type") == "event" and m.get("kind") == "contact_threshold",
+        )
     )
     hello = msgs[0]
     assert hello["type"] == "hello" and hello["decimation"] == 50

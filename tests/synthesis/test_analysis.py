@@ -7,7 +7,7 @@ import pytest
 from afm.analysis import ClosedLoopStack, check_specs, stability_margins, step_analysis, worst_model
 from afm.analysis.step import _expm_metrics
 from afm.design import controller_from_doc
-from afm.synthesis.esa import closed_loop
+from afm.model.controller import closed_loop
 from afm_shared.schemas import PerformanceSpec
 
 

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 
 from afm.errors import SpecError
+from afm.model.controller import closed_loop
 from afm.synthesis.esa import (
     Assignment,
     ObserverBank,
-    closed_loop,
     esa_controller,
     modal_observer,
     solve_gains,

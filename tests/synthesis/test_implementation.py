@@ -6,7 +6,8 @@ import pytest
 from afm.analysis.implementation import ImplementedLoops, implemented_loop_radius
 from afm.design import controller_from_doc, models_from_doc
 from afm.model import box_corners
-from afm.synthesis.esa import Assignment, closed_loop, esa_controller, modal_observer
+from afm.model.controller import closed_loop
+from afm.synthesis.esa import Assignment, esa_controller, modal_observer
 
 
 def test_shipped_controllers_are_stable_as_implemented_on_every_model(paper_design):

@@ -5,7 +5,7 @@ import pytest
 
 from afm.analysis import step_analysis
 from afm.design import compensators_from_doc, controller_from_doc, model_from_doc, models_from_doc
-from afm.synthesis.esa import closed_loop
+from afm.model.controller import closed_loop
 
 
 @pytest.mark.parametrize("name", ["c1", "c2"])

@@ -6,8 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from afm.model.controller import Controller
 from afm.model.plant import ModelSet
-from afm.synthesis.esa import Controller
 
 
 @dataclass(frozen=True)

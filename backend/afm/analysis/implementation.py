@@ -17,8 +17,8 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg
 
+from afm.model.controller import Controller
 from afm.model.plant import ModelSet, modal_part
-from afm.synthesis.esa import Controller
 
 
 def _zoh_many(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:

@@ -17,8 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from afm.model.controller import Controller
 from afm.model.plant import ModelSet
-from afm.synthesis.esa import Controller
 
 
 def _loop_residues(models: ModelSet, ctl: Controller) -> tuple[np.ndarray, np.ndarray]:

@@ -24,8 +24,8 @@ import numpy as np
 import scipy.linalg
 
 from afm.analysis.closed_loop import ClosedLoopStack, stack_closed_loops
+from afm.model.controller import Controller
 from afm.model.plant import ModelSet
-from afm.synthesis.esa import Controller
 
 # Below this squared magnitude a mode has decayed to nothing: flush it to zero
 # instead of letting it underflow into denormals (which are ~100x slower).

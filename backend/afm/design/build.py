@@ -20,10 +20,11 @@ from afm.analysis.specs import SpecCheck, check_specs
 from afm.analysis.step import StepAnalysis, step_analysis
 from afm.errors import SpecError
 from afm.model.actuator import ActuatorFile, load_actuator, load_named_actuator, parse_actuator
+from afm.model.controller import Controller
 from afm.model.grid import box_corners, find_in, model_grid
 from afm.model.plant import ModelSet, PlantModel, actuator_model
 from afm.synthesis.compensator import Compensator, design_compensator
-from afm.synthesis.esa import Controller, GainSolution
+from afm.synthesis.esa import GainSolution
 from afm.synthesis.hinf import hinf_controller
 from afm.synthesis.pid import tune_force_pid
 from afm.synthesis.robustify import HORIZON_FACTOR, ControllerResult, synthesize_controller

@@ -11,9 +11,9 @@ from pydantic import ValidationError
 
 from afm.errors import DesignFileError
 from afm.model.actuator import format_validation_error
+from afm.model.controller import Controller
 from afm.model.plant import ModelSet, PlantModel
 from afm.synthesis.compensator import Compensator
-from afm.synthesis.esa import Controller
 from afm_shared.schemas import ControllerDoc, DesignDocument, GridModelDoc
 
 

@@ -22,9 +22,9 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
+from afm.model.controller import Controller
 from afm.model.plant import PlantModel, modal_part
 from afm.synthesis.compensator import Compensator
-from afm.synthesis.esa import Controller
 
 
 def zoh(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from afm.errors import SpecError
-from afm.synthesis.esa import Controller
+from afm.model.controller import Controller
 
 
 @dataclass(frozen=True)
@@ -63,7 +63,7 @@ def design_compensator(ctl: Controller, poles=(-5.0e4, -4.0e4), *, name: str = "
     Examples
     --------
     >>> import numpy as np
-    >>> from afm.synthesis.esa import Controller
+    >>> from afm.model.controller import Controller
     >>> c = Controller(np.array([[-100.0, 5.0], [0.0, 0.0]]), np.array([[1.0], [-1.0]]),
     ...                np.array([[0.0], [1.0]]), np.array([[2.0, 30.0]]), np.array([[1.0]]))
     >>> cp = design_compensator(c, (-5e4, -4e4))

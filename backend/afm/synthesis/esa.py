@@ -16,12 +16,12 @@ integrator) and the product's controller convention
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
-import control
 import numpy as np
 
 from afm.errors import SpecError
+from afm.model.controller import Controller
 from afm.model.plant import PlantModel
 
 # Two poles closer than this (relative) are "equal": the inverse (pi I - A)^-1
@@ -55,42 +55,6 @@ def _block_diag(blocks: Sequence[np.ndarray]) -> np.ndarray:
         out[i : i + k, i : i + k] = b
         i += k
     return out
-
-
-@dataclass(frozen=True)
-class Controller:
-    """A linear controller ``xc' = Ac xc + Bcy y + Bcr r``, ``u = Cc xc + Dcy y + Dcr r``.
-
-    y in metres, r in metres, u in volts.
-    """
-
-    Ac: np.ndarray
-    Bcy: np.ndarray
-    Bcr: np.ndarray
-    Cc: np.ndarray
-    Dcy: np.ndarray
-    Dcr: np.ndarray = field(default_factory=lambda: np.zeros((1, 1)))
-    name: str = "controller"
-    Bcu: np.ndarray | None = None
-    """Input matrix of the *applied* voltage in the observer form (``None``: no such form).
-
-    An observer-based controller can be written ``xc' = (Ac - Bcu Cc) xc +
-    (Bcy - Bcu Dcy) y + Bcr r + Bcu u_applied``: identical while ``u`` is not
-    limited, and the natural anti-windup when it is (the observers see the
-    voltage the actuator really got). For the ESA controllers ``Bcu = [G; 0]``.
-    """
-
-    @property
-    def order(self) -> int:
-        return self.Ac.shape[0]
-
-    def ss(self) -> control.StateSpace:
-        """Two-input (y, r), one-output (u) python-control system."""
-        return control.ss(self.Ac, np.hstack([self.Bcy, self.Bcr]), self.Cc, np.hstack([self.Dcy, self.Dcr]))
-
-    def feedback_ss(self) -> control.StateSpace:
-        """Transfer from y to u (r = 0): the controller seen by the loop."""
-        return control.ss(self.Ac, self.Bcy, self.Cc, self.Dcy)
 
 
 @dataclass(frozen=True)
@@ -383,19 +347,6 @@ def realise_controller(K: np.ndarray, bank: ObserverBank, name: str = "controlle
     return Controller(Ac, Bcy, Bcr, Cc, np.array([[Ky]]), np.zeros((1, 1)), name, Bcu)
 
 
-def closed_loop(model: PlantModel, ctl: Controller) -> control.StateSpace:
-    """Closed loop from r to [y; u] with state ``[x; xc]``.
-
-    ``A_cl = [[A + B Dcy C, B Cc], [Bcy C, Ac]]`` (Dcr adds ``B Dcr`` to the input).
-    """
-    A, B, C = model.A, model.B, model.C
-    Acl = np.block([[A + B @ ctl.Dcy @ C, B @ ctl.Cc], [ctl.Bcy @ C, ctl.Ac]])
-    Bcl = np.vstack([B @ ctl.Dcr, ctl.Bcr])
-    Ccl = np.vstack([np.hstack([C, np.zeros((1, ctl.order))]), np.hstack([ctl.Dcy @ C, ctl.Cc])])
-    Dcl = np.vstack([[0.0], ctl.Dcr[0]])
-    return control.ss(Acl, Bcl, Ccl, Dcl)
-
-
 def controller_poles(bank: ObserverBank, K: np.ndarray) -> np.ndarray:
     """Poles of the controller itself except its integrator: eig(Lo + G Kz)."""
     no = bank.n_states
@@ -422,6 +373,7 @@ def esa_controller(
     >>> ctl, sol, bank = esa_controller([Assignment(nom, (-20, -300, -220, -5000))], [obs])
     >>> ctl.order
     3
+    >>> from afm.model.controller import closed_loop
     >>> cl = np.linalg.eigvals(closed_loop(nom, ctl).A)
     >>> bool(all(np.min(np.abs(cl - p)) < 1e-3 * abs(p) for p in (-20, -300, -220, -5000)))
     True

@@ -17,8 +17,8 @@ import control
 import numpy as np
 
 from afm.errors import SynthesisError
+from afm.model.controller import Controller
 from afm.model.plant import PlantModel
-from afm.synthesis.esa import Controller
 from afm_shared.schemas import HinfSpec
 
 _UM = 1e6  # metres -> micrometres

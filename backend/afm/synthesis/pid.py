@@ -39,8 +39,8 @@ import numpy as np
 from afm.analysis.closed_loop import ClosedLoopStack
 from afm.analysis.step import step_analysis
 from afm.errors import SpecError
+from afm.model.controller import Controller, closed_loop
 from afm.model.plant import PlantModel
-from afm.synthesis.esa import Controller, closed_loop
 
 #: retune when the local slope at a new setpoint differs from the tuned one by more than this fraction
 #: (10 % of loop gain moves the crossover, hence the response time, by 10 % and the phase margin by < 1 deg)

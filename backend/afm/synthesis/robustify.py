@@ -37,11 +37,11 @@ from afm.analysis.implementation import ImplementedLoops, implemented_loop_radiu
 from afm.analysis.specs import check_specs, worst_model
 from afm.analysis.step import StepAnalysis, step_analysis
 from afm.errors import SpecError
+from afm.model.controller import Controller
 from afm.model.plant import ModelSet, PlantModel
 from afm.synthesis.compensator import design_compensator
 from afm.synthesis.esa import (
     Assignment,
-    Controller,
     GainSolution,
     ObserverBank,
     controller_poles,

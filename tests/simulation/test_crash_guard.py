@@ -218,6 +218,7 @@ def test_a_reference_ramped_past_the_sample_at_full_speed_never_touches(paper_de
         "phases": [
             {
                 "name": "ram",
+                "mode": "approaching",
                 "controller": "c2",
                 "reference": {"kind": "ramp", "start": 0.0, "rate_m_per_s": 1e-3, "end": 1.3e-6},
                 "exits": [{"when": {"signal": "time_in_phase_s", "op": ">=", "value": 3.0}, "next": "end"}],

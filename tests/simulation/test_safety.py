@@ -87,7 +87,7 @@ RECKLESS = {
     "name": "reckless",
     "start": "push",
     "scenario": {"initial_gap_m": 300e-9, "probe": True},
-    "phases": [{"name": "push", "controller": "c2", "reference": {"kind": "hold", "value": 300e-9}}],
+    "phases": [{"name": "push", "mode": "landing", "controller": "c2", "reference": {"kind": "hold", "value": 300e-9}}],
 }
 
 
@@ -154,12 +154,14 @@ def test_a_protocol_that_steps_coarse_with_the_fine_stage_out_faults_and_retract
         "phases": [
             {
                 "name": "out",
+                "mode": "approaching",
                 "controller": "c1",
                 "reference": {"kind": "hold", "value": 600e-9},
                 "exits": [{"when": {"signal": "z_m", "op": ">=", "value": 550e-9, "hold_s": 0.01}, "next": "step"}],
             },
             {
                 "name": "step",
+                "mode": "approaching",
                 "controller": "c1",
                 "reference": {"kind": "hold", "value": 600e-9},
                 "actions": [{"action": "coarse_step", "direction": 1}],
@@ -237,7 +239,9 @@ def test_a_protocol_started_after_an_unsupervised_trip_has_its_safety_rules_arme
         "format": "afm-protocol/1",
         "name": "reckless",
         "start": "push",
-        "phases": [{"name": "push", "controller": "c2", "reference": {"kind": "hold", "value": 300e-9}}],
+        "phases": [
+            {"name": "push", "mode": "landing", "controller": "c2", "reference": {"kind": "hold", "value": 300e-9}}
+        ],
     }
     res = Supervisor(sim, parse_protocol(raw)).run(max_time_s=2.0)
     assert res.state == "fault" and "tip retracted" in res.message  # tripped again, and retracted

@@ -6,8 +6,14 @@ Fig. 20a), a reference generator, optional entry actions and an ordered list
 of exits: the first exit whose condition has held for ``hold_s`` moves to
 its ``next`` phase (or ``end``). Reference values can be absolute (m) or
 anchored to what happened: the position at phase entry, at the detection
-event, at the contact threshold. The engine only executes; a user composes a
-new protocol by writing a file like the bundled ``protocol-*.json``.
+event, at the contact threshold. Each phase declares the operator mode it
+puts the loop in (``mode``: what the UI and the service report while it
+runs). The engine only executes; a user composes a new protocol by writing a
+file like the bundled ``protocol-*.json``.
+
+Files written before phases declared their mode are migrated when read
+(:func:`migrate_protocol`): a phase without ``mode`` gets the one its name had
+in the product's own plans; any other name must say its mode.
 
 Safety rules (crash limit, global abort, travel limit, watchdog, coarse-step
 interlock) are not part of a protocol: they always hold.
@@ -39,6 +45,11 @@ Signal = Literal[
     "tracking_error_m",
 ]
 EventName = Literal["contact_detected", "contact_threshold", "not_found"]
+#: what a phase tells the operator the loop is doing (``afm_shared``'s loop modes but the loop's own
+#: ``fault`` and ``offline``, which no plan can declare)
+PhaseMode = Literal[
+    "approaching", "landing", "in_contact_region", "force_control", "sweeping", "retracting", "retracted"
+]
 
 
 class ProtocolError(AFMError):
@@ -142,6 +153,7 @@ class Action(_Strict):
 class Phase(_Strict):
     name: str = Field(min_length=1, max_length=64, pattern=r"^[a-z0-9_\-]+$")
     description: str = ""
+    mode: PhaseMode = Field(description="the operator mode while this phase runs")
     controller: Literal["c1", "c2", "force"]
     reference: Reference | None = None
     setpoint_hz: float | Literal["current"] | None = Field(
@@ -261,9 +273,55 @@ def load_protocol(name_or_path: str | Path) -> Protocol:
     return parse_protocol(raw, str(p))
 
 
+#: the mode each phase name of the product's own plans had before phases declared it (Protocols I-III, the
+#: sweep, the supervisor's retracts): the one place a mode still follows from a name, for files of that time
+LEGACY_MODES: dict[str, str] = {
+    "approach": "approaching", "settle": "approaching", "zero": "approaching", "extend": "approaching",
+    "withdraw": "approaching", "coarse": "approaching", "retry": "approaching", "c1_step": "approaching",
+    "back_off": "landing", "characterise": "landing", "retreat": "landing", "c2_sine": "landing",
+    "landed": "in_contact_region", "hold": "in_contact_region", "force": "force_control",
+    "move": "sweeping", "sweep": "sweeping", "back": "sweeping",
+    "retract": "retracting", "c1_return": "retracting", "safety-retract": "retracting",
+    "sensor-withdraw": "retracting", "retracted": "retracted",
+}  # fmt: skip
+
+
+def migrate_protocol(raw: dict) -> dict:
+    """``raw`` with a ``mode`` for every phase that lacks one, from :data:`LEGACY_MODES` (a copy; no I/O).
+
+    A phase whose name is not in the table keeps no mode, and validation then
+    names it: only its author knows what it does.
+
+    >>> migrate_protocol({"phases": [{"name": "extend"}, {"name": "mine", "mode": "landing"}]})["phases"]
+    [{'name': 'extend', 'mode': 'approaching'}, {'name': 'mine', 'mode': 'landing'}]
+    """
+    phases = raw.get("phases")
+    if not isinstance(phases, list):
+        return raw
+    out = []
+    for ph in phases:
+        if isinstance(ph, dict) and "mode" not in ph and ph.get("name") in LEGACY_MODES:
+            ph = {**ph, "mode": LEGACY_MODES[ph["name"]]}
+        out.append(ph)
+    return {**raw, "phases": out}
+
+
 def parse_protocol(raw: object, source: str = "protocol") -> Protocol:
     if not isinstance(raw, dict):
         raise ProtocolError(f"{source}: a protocol must be a JSON object")
+    raw = migrate_protocol(raw)
+    phases = raw.get("phases")
+    unsaid = (
+        [ph.get("name") for ph in phases if isinstance(ph, dict) and "mode" not in ph]
+        if isinstance(phases, list)
+        else []
+    )
+    if unsaid:
+        modes = ", ".join(PhaseMode.__args__)
+        raise ProtocolError(
+            f'{source}: phase(s) {", ".join(map(repr, unsaid))} declare no mode: give each a "mode", the operator '
+            f"mode while it runs (one of {modes})"
+        )
     try:
         return Protocol.model_validate(raw)
     except ValidationError as exc:

@@ -94,6 +94,7 @@ RETRACT_SETTLE_S = 0.06
 RETRACT_PHASES = (
     Phase(
         name="safety-retract",
+        mode="retracting",
         controller="c2",
         description="fast withdraw with controller 2 to 0",
         reference=Reference(kind="hold", value=0.0),
@@ -105,6 +106,7 @@ RETRACT_PHASES = (
     ),
     Phase(
         name="retracted",
+        mode="retracted",
         controller="c1",
         description="fine stage held at 0 by controller 1",
         reference=Reference(kind="hold", value=0.0),
@@ -112,6 +114,7 @@ RETRACT_PHASES = (
     # a label for the loop's own open-loop withdraw (never entered by a protocol's exit in practice)
     Phase(
         name="sensor-withdraw",
+        mode="retracting",
         controller="c2",
         description="sensor fault: controllers frozen, the voltage falls open loop to its lower limit at a "
         "bounded slew rate; once every reading is valid again the loop is re-armed into safety-retract",

@@ -114,6 +114,7 @@ def sweep_protocol(req: SweepRequest, center_m: float, current_ref_m: float) -> 
         op = ">=" if end >= start else "<="
         return Phase(
             name=name,
+            mode="sweeping",
             controller="c2",
             reference=Reference(kind="ramp", start=start, rate_m_per_s=rate, end=end),
             exits=[ExitRule(when=Cond(signal="z_ref_m", op=op, value=end), next=nxt)],
@@ -130,6 +131,7 @@ def sweep_protocol(req: SweepRequest, center_m: float, current_ref_m: float) -> 
             ramp("move", current_ref_m, bottom, "sweep"),
             Phase(
                 name="sweep",
+                mode="sweeping",
                 controller="c2",
                 record=True,
                 # start at the bottom of the sine (farthest from the sample): phase -pi/2
@@ -143,7 +145,13 @@ def sweep_protocol(req: SweepRequest, center_m: float, current_ref_m: float) -> 
                 exits=[ExitRule(when=Cond(signal="time_in_phase_s", op=">=", value=duration), next="back")],
             ),
             ramp("back", bottom, current_ref_m, "hold"),
-            Phase(name="hold", controller="c2", landed=True, reference=Reference(kind="hold", value=current_ref_m)),
+            Phase(
+                name="hold",
+                mode="in_contact_region",
+                controller="c2",
+                landed=True,
+                reference=Reference(kind="hold", value=current_ref_m),
+            ),
         ],
     )
 

@@ -41,17 +41,6 @@ from afm_shared.schemas import CONTROLLER_CODES, DesignDocument, LoopState, Safe
 
 log = logging.getLogger("afm.targets.sim")
 
-#: operator-facing mode of each protocol phase (afm_shared.schemas.loop.LoopMode)
-MODES_BY_PHASE = {
-    "extend": "approaching", "withdraw": "approaching", "coarse": "approaching", "approach": "approaching",
-    "retry": "approaching",
-    "back_off": "landing", "characterise": "landing", "retreat": "landing",
-    "landed": "in_contact_region", "force": "force_control",
-    "move": "sweeping", "sweep": "sweeping", "back": "sweeping", "hold": "in_contact_region",
-    "safety-retract": "retracting", "retracted": "retracted", "retract": "retracting",
-    "sensor-withdraw": "retracting",
-}  # fmt: skip
-
 
 def telemetry_rows(rows: np.ndarray) -> np.ndarray:
     """Kernel records -> the columns of :data:`afm.targets.base.TELEMETRY_COLUMNS`."""
@@ -398,19 +387,20 @@ class SimTarget:
     # --- state -------------------------------------------------------------------------------
     def _after_step(self) -> None:
         sup = self.sup
-        cur = sup.current.name if sup.current is not None else None
+        phase = sup.current
         if sup.state == "fault":
             self.last_fault = sup.message
             self._sweep_end("interrupted", sup.message)
-            self.mode = "retracting" if cur in ("safety-retract", "sensor-withdraw") else "fault"
+            # retracting while the safety retract runs; a fault once it has ended
+            self.mode = "retracting" if phase is not None and phase.mode == "retracting" else "fault"
             self.selector = "controller2"
             return
-        if self._sweep is not None and cur == "hold":
+        if self._sweep is not None and phase is not None and phase.landed:  # the sweep is back at its hold
             self._sweep_end("done", "completed")
         if sup.state == "done" and self.sim.fine_retracted:  # e.g. Protocol II ends on controller 1 at 0
             self.mode = "retracted"
-        elif self.mode != "force_control":
-            self.mode = MODES_BY_PHASE.get(cur, self.mode)
+        elif self.mode != "force_control" and phase is not None:
+            self.mode = phase.mode
         if self.mode == "retracted":
             self.contact = False
         elif self.mode == "approaching":  # an approach after a detection it could not confirm (a retry) starts afresh

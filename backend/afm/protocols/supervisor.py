@@ -377,6 +377,23 @@ class Supervisor:
         else:
             self._pid_future = self.background.submit(_tune, *args)
 
+    def apply_finished_tuning(self) -> None:
+        """Apply a tuning that finished in the background (a no-op while none is pending or it still runs).
+
+        A tuning that failed leaves the PID as it was and says why in a
+        ``limit_hit`` event: the loop goes on.
+        """
+        fut = self._pid_future
+        if fut is None or not fut.done():
+            return
+        self._pid_future = None
+        try:
+            pid = fut.result()
+        except Exception as exc:  # a numerical failure of the tuning must not stop the loop
+            self.emit("limit_hit", f"PID tuning failed ({exc}): the PID keeps its tuning")
+            return
+        self._apply_pid(pid)
+
     def _apply_pid(self, pid: dict) -> None:
         from afm.synthesis.pid import ForcePID
 
@@ -492,9 +509,7 @@ class Supervisor:
     def step(self, n: int) -> None:
         """Advance the loop by ``n`` samples, handling every exit and trip on the way."""
         s = self.sim
-        if self._pid_future is not None and self._pid_future.done():
-            fut, self._pid_future = self._pid_future, None
-            self._apply_pid(fut.result())
+        self.apply_finished_tuning()
         left, idle_exits = n, 0
         while left > 0:
             try:

@@ -24,6 +24,20 @@ from afm_shared.schemas import DesignDocument, LoopState, SweepRequest, SwitchIn
 TELEMETRY_COLUMNS = ("t_s", "z_m", "z_ref_m", "delta_f_hz", "u_v", "controller", "phase", "flags")
 
 
+#: the deepest force setpoint is this fraction of the crash limit: a regulated tip dithers about its setpoint by the
+#: PLL's noise and the loop's transients, which must stay clear of the limit that retracts it
+SETPOINT_CRASH_FRACTION = 0.8
+
+
+def safe_setpoint_range(crash_delta_f_hz: float, detection_hz: float) -> tuple[float, float]:
+    """Force setpoints the loop accepts (Hz): from ``SETPOINT_CRASH_FRACTION`` of the crash limit to detection.
+
+    >>> safe_setpoint_range(-1.0, -0.1)
+    (-0.8, -0.1)
+    """
+    return SETPOINT_CRASH_FRACTION * crash_delta_f_hz, detection_hz
+
+
 class CommandRefused(AFMError):
     """A command the loop cannot carry out now (the message says why); the loop keeps running."""
 

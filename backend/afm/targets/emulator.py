@@ -49,13 +49,12 @@ import numpy as np
 import afm
 from afm.design import load_design, parse_design
 from afm.errors import AFMError
-from afm.protocols.plan import Protocol, load_protocol, parse_protocol
+from afm.protocols.plan import Protocol, parse_protocol
 from afm.protocols.plan import ProtocolError as PlanError
-from afm.protocols.supervisor import Supervisor
 from afm.simulation.config import SimConfig
 from afm.simulation.discrete import DiscreteController
 from afm.simulation.engine import Simulator
-from afm.targets.base import TELEMETRY_COLUMNS, CommandRefused
+from afm.targets.base import TELEMETRY_COLUMNS, CommandRefused, safe_setpoint_range
 from afm.targets.protocol import (
     CAPABILITIES,
     HEARTBEAT_S,
@@ -262,15 +261,7 @@ class EmulatedLoop(SimTarget):
                 f"protocol {protocol!r} was not uploaded (uploaded: {', '.join(sorted(self._inst.protocols))})"
             )
 
-        def go() -> None:
-            if self.mode not in ("retracted", "fault"):
-                raise CommandRefused(f"cannot land while {self.mode.replace('_', ' ')}: retract first")
-            self.contact, self.last_fault = False, None
-            self.detection_z = self.threshold_z = None
-            self._supervise(proto)
-            self.mode = "approaching"
-
-        self._call(go)
+        self._land(proto)
 
     def _call(self, fn, timeout: float = 5.0):
         # the snapshot is refreshed with the command, in the loop thread: the state the target sends before
@@ -284,7 +275,7 @@ class EmulatedLoop(SimTarget):
 
     def setpoint_range(self) -> tuple[float, float]:
         # the uploaded crash limit, not the probe file's
-        return 0.8 * self.sim.crash_df, self.sim.probe.detection_hz
+        return safe_setpoint_range(self.sim.crash_df, self.sim.probe.detection_hz)
 
     def link_lost(self, reason: str) -> bool:
         """Watchdog: retract by the supervisor's retract sequence, as a fault. True when the tip had to move."""
@@ -297,9 +288,7 @@ class EmulatedLoop(SimTarget):
                 return False
             self._sweep_end("interrupted", message)
             if self.sup is None:  # nothing running: a supervisor just for the retract sequence
-                self.sup = Supervisor(
-                    self.sim, load_protocol("protocol-ii"), on_event=self._emit, keep_records=False, on_rows=self._push
-                )
+                self.sup = self._safety_supervisor()
             self.sup.fault(message)
             self.selector, self.mode, self.last_fault = "controller2", "retracting", message
             return True

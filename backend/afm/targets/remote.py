@@ -43,7 +43,7 @@ from afm.protocols.plan import load_protocol, preset_protocols
 from afm.protocols.supervisor import RETRACT_PHASES
 from afm.simulation.discrete import discretise_controller
 from afm.simulation.probe import ProbeParams, load_probe
-from afm.targets.base import CommandRefused, LoopStats, SweepSink, TargetOffline, TelemetryRing
+from afm.targets.base import CommandRefused, LoopStats, SweepSink, TargetOffline, TelemetryRing, safe_setpoint_range
 from afm.targets.protocol import (
     HEARTBEAT_S,
     LINK_TIMEOUT_S,
@@ -806,14 +806,14 @@ class RemoteTarget:
     def _offline_state(self) -> LoopState:
         """What ``state()`` says before the target ever answered."""
         p, lim, d = self._probe, self.design.actuator["limits"], self.design
+        lo, hi = safe_setpoint_range(p.crash_limit_hz, p.detection_hz)
         return LoopState(
             target_kind="tcp", target_online=False, mode="offline", online_controller="none", selector="controller2",
             design_id=self.design_id, design_name=d.name, time_s=0.0, z_m=0.0, z_ref_m=0.0, delta_f_hz=0.0, u_v=0.0,
             coarse_position_m=0.0, force_setpoint_hz=p.contact_threshold_hz, contact_detected=False,
             limits=SafetyLimits(crash_delta_f_hz=p.crash_limit_hz, abort_abs_delta_f_hz=p.abort_abs_hz,
                                 u_min_v=float(lim["u_min_v"]), u_max_v=float(lim["u_max_v"]),
-                                fine_travel_m=float(lim["fine_travel_m"]), setpoint_min_hz=0.8 * p.crash_limit_hz,
-                                setpoint_max_hz=p.detection_hz),
+                                fine_travel_m=float(lim["fine_travel_m"]), setpoint_min_hz=lo, setpoint_max_hz=hi),
             pid_slope_hz_per_m=d.force_pid.slope_hz_per_m, phase_names=[ph.name for ph in RETRACT_PHASES],
         )  # fmt: skip
 

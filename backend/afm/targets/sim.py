@@ -36,7 +36,7 @@ from afm.protocols.sweep import cycles, sweep_center, sweep_protocol
 from afm.simulation import kernel as kn
 from afm.simulation.config import SimConfig, load_sim_config
 from afm.simulation.engine import SimulationDiverged, Simulator
-from afm.targets.base import CommandRefused, LoopStats, SweepSink, TelemetryRing
+from afm.targets.base import CommandRefused, LoopStats, SweepSink, TelemetryRing, safe_setpoint_range
 from afm_shared.schemas import CONTROLLER_CODES, DesignDocument, LoopState, SafetyLimits, SweepRequest, SwitchInfo
 
 log = logging.getLogger("afm.targets.sim")
@@ -153,6 +153,8 @@ class SimTarget:
             if n > 0:
                 self.sup.step(n)
                 self._after_step()
+            if self._tuner is not None and self._tuner is not self.sup:  # e.g. a sweep started while it tuned
+                self._tuner.apply_finished_tuning()
         except SimulationDiverged as exc:
             # the simulated instrument is restarted retracted (a power cycle); the service goes on
             self._sweep_end("failed", str(exc))
@@ -178,8 +180,8 @@ class SimTarget:
         if not rows.size:
             return
         self.telemetry.append(telemetry_rows(rows))
-        if self._sweep is not None and self.sup is not None and self.sup.current is not None \
-                and self.sup.current.name == "sweep":  # fmt: skip
+        cur = self.sup.current if self.sup is not None else None
+        if self._sweep is not None and cur is not None and cur.record:  # the sweep plan records its sine, only it
             self._sweep_block(rows)
 
     # --- events ---------------------------------------------------------------------------
@@ -228,12 +230,22 @@ class SimTarget:
 
     def _supervise(self, protocol) -> None:
         sup = Supervisor(
-            self.sim, protocol, stop_before_force=True, on_event=self._emit, keep_records=False, on_rows=self._push
+            self.sim,
+            protocol,
+            stop_before_force=True,
+            on_event=self._emit,
+            keep_records=False,
+            on_rows=self._push,
+            background=self._background,  # the PID tuning (tens of ms of python-control) off the loop thread
         )
         sup.start()
         self.sup = sup  # only once it started: a refused start leaves the running supervisor in charge
 
     def land(self, protocol: str = "protocol-iii") -> None:
+        """Run a bundled protocol (or a plan file) from the retracted state."""
+        self._land(load_protocol(protocol))
+
+    def _land(self, protocol) -> None:
         def go():
             if self.mode not in ("retracted", "fault"):
                 raise CommandRefused(f"cannot land while {self.mode.replace('_', ' ')}: retract first")
@@ -241,7 +253,7 @@ class SimTarget:
                 raise CommandRefused(f"cannot land during a {self.sim.sensor_fault.message}")
             self.contact, self.last_fault = False, None
             self.detection_z = self.threshold_z = None
-            self._supervise(load_protocol(protocol))
+            self._supervise(protocol)
             self._tuner = self.sup
             self.mode = "approaching"
 
@@ -253,9 +265,7 @@ class SimTarget:
         def go():
             self._sweep_end("interrupted", f"interrupted by a retract ({origin})")
             if self.sup is None:  # nothing running: a supervisor just for the retract sequence
-                self.sup = Supervisor(
-                    self.sim, load_protocol("protocol-ii"), on_event=self._emit, keep_records=False, on_rows=self._push
-                )
+                self.sup = self._safety_supervisor()
             self.sup.retract(origin)
             self.selector = "controller2"
             self.mode = "retracting"
@@ -299,7 +309,7 @@ class SimTarget:
     def setpoint_range(self) -> tuple[float, float]:
         """Safe Delta-f setpoints: between the crash limit (with margin) and the detection level."""
         p = self.sim.probe
-        return 0.8 * p.crash_limit_hz, p.detection_hz
+        return safe_setpoint_range(p.crash_limit_hz, p.detection_hz)
 
     def set_force_setpoint(self, delta_f_hz: float) -> float:
         lo, hi = self.setpoint_range()

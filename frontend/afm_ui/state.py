@@ -31,7 +31,7 @@ from afm_shared.schemas import (
     TelemetryFrame,
     TelemetryHello,
 )
-from afm_shared.schemas.loop import FLAG_RECORDING
+from afm_shared.schemas.loop import FLAG_RECORDING, TELEMETRY_COLUMNS
 
 from .display import ForceRegion, length, region_label
 
@@ -42,8 +42,8 @@ from .display import ForceRegion, length, region_label
 DETECTION_HZ = -0.1
 CONTACT_HZ = -0.4
 
-#: telemetry columns as stored in the ring (one float64 row per sample)
-COLUMNS = ("t_s", "z_m", "z_ref_m", "delta_f_hz", "u_v", "controller", "phase", "flags")
+#: telemetry columns as stored in the ring (one float64 row per sample): the stream's own
+COLUMNS = TELEMETRY_COLUMNS
 T, Z, ZREF, DF, U, CTRL, PHASE, FLAGS = range(len(COLUMNS))
 
 

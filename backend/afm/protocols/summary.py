@@ -20,8 +20,10 @@ import numpy as np
 
 from afm.protocols.supervisor import RunResult, margins
 from afm.simulation import kernel as kn
+from afm_shared.schemas.loop import CONTROLLER_CODES
 
-CONTROLLER_NAMES = {1: "c1", 2: "c2", 3: "force"}
+#: the recorded controller codes back to their names (afm_shared's CONTROLLER_CODES, "none" left out)
+CONTROLLER_NAMES = {code: name for name, code in CONTROLLER_CODES.items() if name != "none"}
 
 
 def phase_segments(res: RunResult) -> list[dict]:

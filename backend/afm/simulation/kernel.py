@@ -51,6 +51,17 @@ import numba
 import numpy as np
 
 from afm.simulation.hysteresis import hysteresis_output
+from afm.simulation.probe import table_lookup
+from afm_shared.schemas.loop import (
+    CONTROLLER_CODES,
+    FLAG_CONTACT,
+    FLAG_CRASH,
+    FLAG_GUARD_LIMITED,
+    FLAG_RECORDING,
+    FLAG_RETRACTING,
+    FLAG_SATURATED,
+    FLAG_SENSOR_FAULT,
+)
 
 # --- float state ``fs`` ---------------------------------------------------
 T, Z_TRUE, Y, DF_TRUE, DF, PLL, DF_DRIFT, U, U_CMD, REF = range(10)
@@ -96,8 +107,14 @@ N_IS = 18
 DIVERGED_Z_M = 1.0
 # --- status codes ---------------------------------------------------------
 RAN, EXITED, CRASHED, DIVERGED, SENSOR_FAULT, SENSOR_OK = 0, 1, 2, 3, 4, 5
-# --- flags (bit mask, as in afm_shared.schemas.loop) ----------------------
-F_SAT, F_CRASH, F_CONTACT, F_RETRACT, F_RECORD, F_SENSOR, F_LIMITED = 1, 2, 4, 8, 16, 32, 64
+#: the controller column's codes (afm_shared.schemas.loop.CONTROLLER_CODES): c1, c2, force control
+CTRL_C1, CTRL_C2, CTRL_FORCE = (
+    float(CONTROLLER_CODES["c1"]), float(CONTROLLER_CODES["c2"]), float(CONTROLLER_CODES["force"]),
+)  # fmt: skip
+# --- flags (bit mask): afm_shared.schemas.loop defines them for the loop and every client -----------
+F_SAT, F_CRASH, F_CONTACT, F_RETRACT, F_RECORD, F_SENSOR, F_LIMITED = (
+    FLAG_SATURATED, FLAG_CRASH, FLAG_CONTACT, FLAG_RETRACTING, FLAG_RECORDING, FLAG_SENSOR_FAULT, FLAG_GUARD_LIMITED,
+)  # fmt: skip
 # --- sensors, causes of a sensor fault, reasons of a trip --------------------
 SENSOR_Z, SENSOR_DF = 1, 2
 CAUSE_Z_NAN, CAUSE_Z_STUCK, CAUSE_DF_NAN, CAUSE_DF_STUCK, CAUSE_Z_JUMP = 1, 2, 4, 8, 16
@@ -174,18 +191,6 @@ def reference(refp, tau):  # pragma: no cover - compiled
     if a > refp[4]:
         a = refp[4]
     return refp[1] + a * np.sin(refp[2] * tau)
-
-
-@numba.njit(cache=True, nogil=True)
-def table_value(d0, step, vals, d):  # pragma: no cover - compiled
-    x = (d - d0) / step
-    if x <= 0.0:
-        return vals[0]
-    if not x < vals.size - 1:  # beyond the table, or not a number: never an index out of it
-        return vals[vals.size - 1]
-    i = int(x)
-    f = x - i
-    return vals[i] + f * (vals[i + 1] - vals[i])
 
 
 @numba.njit(cache=True, nogil=True)
@@ -350,7 +355,8 @@ def run(
                 fs[GAP_MIN] = gap
             df_prev = fs[DF]
             if probe_on:
-                dft = table_value(tbl_d0, tbl_step, tbl, gap)
+                # the probe's own lookup: the table, and its 1/d far field beyond it (a coarse approach from far)
+                dft = table_lookup(tbl_d0, tbl_step, tbl, gap)
                 fs[DF_TRUE] = dft
                 # the PLL (afm.simulation.pll): phase detector, PI loop filter, VCO, output filter; linear model
                 u_pll = dft + noise[s, 1]
@@ -787,7 +793,7 @@ def run(
             rec[rows, C_Z] = fs[Y_HELD]
             rec[rows, C_DF] = fs[DF_HELD]
             rec[rows, C_U] = u
-            rec[rows, C_CTRL] = 3.0 if ist[FORCE] == 1 else on + 1.0
+            rec[rows, C_CTRL] = CTRL_FORCE if ist[FORCE] == 1 else (CTRL_C1 if on == 0 else CTRL_C2)
             rec[rows, C_FLAGS] = flags
             rec[rows, C_ZTRUE] = fs[Z_TRUE]
             rec[rows, C_GAP] = fs[GAP]

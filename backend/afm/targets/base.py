@@ -19,10 +19,7 @@ import numpy as np
 
 from afm.errors import AFMError
 from afm_shared.schemas import DesignDocument, LoopState, SweepRequest, SwitchInfo
-
-#: telemetry columns, in this order, in every ring and every frame
-TELEMETRY_COLUMNS = ("t_s", "z_m", "z_ref_m", "delta_f_hz", "u_v", "controller", "phase", "flags")
-
+from afm_shared.schemas.loop import TELEMETRY_COLUMNS
 
 #: the deepest force setpoint is this fraction of the crash limit: a regulated tip dithers about its setpoint by the
 #: PLL's noise and the loop's transients, which must stay clear of the limit that retracts it

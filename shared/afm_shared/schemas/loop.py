@@ -215,8 +215,12 @@ class TelemetryFrame(_Msg):
     )
 
 
+#: the bits of ``flags``, as the compiled loop sets them (afm.simulation.kernel reads these)
 FLAG_SATURATED, FLAG_CRASH, FLAG_CONTACT, FLAG_RETRACTING, FLAG_RECORDING, FLAG_SENSOR_FAULT = 1, 2, 4, 8, 16, 32
 FLAG_GUARD_LIMITED = 64
+
+#: the telemetry columns, in this order, in every ring (one float64 row per sample) and every frame
+TELEMETRY_COLUMNS = ("t_s", "z_m", "z_ref_m", "delta_f_hz", "u_v", "controller", "phase", "flags")
 
 
 class TelemetryHello(_Msg):

@@ -57,9 +57,12 @@ from afm.simulation.engine import Simulator
 from afm.targets.base import TELEMETRY_COLUMNS, CommandRefused, safe_setpoint_range
 from afm.targets.protocol import (
     CAPABILITIES,
+    HANDSHAKE_TIMEOUT_S,
     HEARTBEAT_S,
+    MAX_BAD_MESSAGES,
     MAX_FRAME_BYTES,
     PROTOCOL_VERSION,
+    SEND_TIMEOUT_S,
     TO_TARGET,
     WATCHDOG_S,
     Ack,
@@ -110,14 +113,9 @@ STATE_PERIOD_S = 0.05
 #: telemetry never lags the loop by more than this: older samples are dropped (and counted) for a slow backend
 MAX_TELEMETRY_LAG_S = 0.25
 MAX_TELEMETRY_ROWS = 5000
-#: a send that has not completed after this long means a dead or stalled backend
-SEND_TIMEOUT_S = 2.0
 SEND_BUFFER_BYTES = 256 * 1024
-HANDSHAKE_TIMEOUT_S = 5.0
 #: how long a new backend waits for the previous connection to end before it is told "busy"
 BUSY_GRACE_S = 1.0
-#: invalid messages tolerated on one connection before it is closed
-MAX_ERRORS = 100
 SWEEP_BLOCK_SAMPLES = 2500
 BACKLOG_LIMIT = 256
 #: relative difference above which an uploaded matrix is reported as differing from the target's own
@@ -487,8 +485,8 @@ class _Session(FrameSender):
             self.errors += 1
             log.warning("invalid message from %s: %s", self.peer, exc)
             self.error(exc)
-            if self.errors > MAX_ERRORS:
-                self.close(f"more than {MAX_ERRORS} invalid messages")
+            if self.errors > MAX_BAD_MESSAGES:
+                self.close(f"more than {MAX_BAD_MESSAGES} invalid messages")
             return
         if isinstance(msg, Ping):
             self.outbox.put(Ack(id=msg.id, result=self.em.ping_result(msg)))

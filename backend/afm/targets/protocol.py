@@ -52,6 +52,12 @@ HEARTBEAT_S = 0.1
 WATCHDOG_S = 0.5
 #: the backend declares the link lost when nothing arrived from the target for LINK_TIMEOUT_S
 LINK_TIMEOUT_S = 1.0
+#: either side: the peer's hello must arrive within this time of the connection
+HANDSHAKE_TIMEOUT_S = 5.0
+#: either side: a send that has not completed after this long means a dead or stalled peer (the link is dropped)
+SEND_TIMEOUT_S = 2.0
+#: either side: invalid messages tolerated on one connection before it is closed
+MAX_BAD_MESSAGES = 100
 #: largest number of samples in one telemetry or sweep block
 MAX_BLOCK_SAMPLES = 100_000
 #: largest controller order a target must accept

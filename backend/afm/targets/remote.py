@@ -45,10 +45,13 @@ from afm.simulation.discrete import discretise_controller
 from afm.simulation.probe import ProbeParams, load_probe
 from afm.targets.base import CommandRefused, LoopStats, SweepSink, TargetOffline, TelemetryRing, safe_setpoint_range
 from afm.targets.protocol import (
+    HANDSHAKE_TIMEOUT_S,
     HEARTBEAT_S,
     LINK_TIMEOUT_S,
+    MAX_BAD_MESSAGES,
     MAX_FRAME_BYTES,
     PROTOCOL_VERSION,
+    SEND_TIMEOUT_S,
     TO_BACKEND,
     Ack,
     BackendHello,
@@ -89,7 +92,6 @@ log = logging.getLogger("afm.remote")
 #: loop rate assumed until a target's hello says (the telemetry route divides by it)
 DEFAULT_RATE_HZ = 50000.0
 CONNECT_TIMEOUT_S = 1.0
-HANDSHAKE_TIMEOUT_S = 5.0
 REPLY_TIMEOUT_S = 5.0
 UPLOAD_TIMEOUT_S = 30.0
 #: a retract not acknowledged within this time drops the link, so that the target's watchdog retracts
@@ -97,9 +99,6 @@ RETRACT_TIMEOUT_S = 1.0
 #: reconnection delays: first, and the cap of the doubling
 BACKOFF_S = (0.1, 1.0)
 SEND_QUEUE_LIMIT = 1024
-SEND_TIMEOUT_S = 2.0
-#: invalid messages from the target tolerated on one connection
-MAX_BAD_MESSAGES = 100
 #: samples of round-trip time and telemetry latency kept for the link statistics
 STATS_WINDOW = 200
 

@@ -215,7 +215,7 @@ FIG19_INITIAL_GAP_M = 1.15e-6
 def _sweep_request(omega, amplitude, range_m, cycles, center):
     from pydantic import ValidationError
 
-    from afm.model.actuator import format_validation_error
+    from afm.documents import format_validation_error
     from afm_shared.schemas import SweepRequest
 
     raw = {"omega_rad_s": omega, "amplitude_m": amplitude, "range_m": range_m, "cycles": cycles, "center_m": center}

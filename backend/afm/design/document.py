@@ -7,10 +7,9 @@ from importlib import resources
 from pathlib import Path
 
 import numpy as np
-from pydantic import ValidationError
 
+from afm.documents import read_json, validate_document
 from afm.errors import DesignFileError
-from afm.model.actuator import format_validation_error
 from afm.model.controller import Controller
 from afm.model.plant import ModelSet, PlantModel
 from afm.synthesis.compensator import Compensator
@@ -40,24 +39,11 @@ def load_design(path: str | Path | None = None) -> DesignDocument:
         message names the offending field.
     """
     p = Path(path) if path is not None else default_design_path()
-    try:
-        raw = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise DesignFileError(f"design file {p} does not exist") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DesignFileError(f"cannot read design file {p}: {exc}") from None
-    except json.JSONDecodeError as exc:
-        raise DesignFileError(f"design file {p} is not valid JSON: {exc}") from None
-    return parse_design(raw, str(p))
+    return parse_design(read_json(p, "design file", DesignFileError), str(p))
 
 
 def parse_design(raw: object, source: str = "design") -> DesignDocument:
-    if not isinstance(raw, dict):
-        raise DesignFileError(f"{source}: a design document must be a JSON object")
-    try:
-        return DesignDocument.model_validate(raw)
-    except ValidationError as exc:
-        raise DesignFileError(f"{source}: {format_validation_error(exc)}") from None
+    return validate_document(raw, DesignDocument, DesignFileError, source, "a design document")
 
 
 def controller_from_doc(doc: ControllerDoc) -> Controller:

@@ -6,10 +6,8 @@ import json
 from importlib import resources
 from pathlib import Path
 
-from pydantic import ValidationError
-
+from afm.documents import read_json, validate_document
 from afm.errors import SpecError
-from afm.model.actuator import format_validation_error
 from afm_shared.schemas import DesignSpec
 
 
@@ -30,15 +28,7 @@ def load_preset(name: str) -> DesignSpec:
 def load_spec(path: str | Path) -> DesignSpec:
     """Read and validate a user's design spec (JSON)."""
     p = Path(path)
-    try:
-        raw = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise SpecError(f"spec file {p} does not exist") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SpecError(f"cannot read spec file {p}: {exc}") from None
-    except json.JSONDecodeError as exc:
-        raise SpecError(f"spec file {p} is not valid JSON: {exc}") from None
-    spec = parse_spec(raw, str(p))
+    spec = parse_spec(read_json(p, "spec file", SpecError), str(p))
     if spec.actuator_file is not None and not Path(spec.actuator_file).is_absolute():
         # a model file named by a spec file is found beside it, wherever the command runs
         spec = spec.model_copy(update={"actuator_file": str(p.parent / spec.actuator_file)})
@@ -47,9 +37,4 @@ def load_spec(path: str | Path) -> DesignSpec:
 
 def parse_spec(raw: object, source: str = "spec") -> DesignSpec:
     """Validate an already-parsed spec; every problem names its field."""
-    if not isinstance(raw, dict):
-        raise SpecError(f"{source}: a design spec must be a JSON object")
-    try:
-        return DesignSpec.model_validate(raw)
-    except ValidationError as exc:
-        raise SpecError(f"{source}: {format_validation_error(exc)}") from None
+    return validate_document(raw, DesignSpec, SpecError, source, "a design spec")

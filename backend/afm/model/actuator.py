@@ -11,13 +11,13 @@ on load and every problem is named.
 
 from __future__ import annotations
 
-import json
 import math
 from importlib import resources
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from afm.documents import read_json, validate_document
 from afm.errors import ModelFileError
 
 ACTUATOR_FORMAT = "afm-actuator/1"
@@ -165,32 +165,9 @@ def load_actuator(path: str | Path | None = None) -> ActuatorFile:
         offending field.
     """
     p = Path(path) if path is not None else default_actuator_path()
-    try:
-        raw = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise ModelFileError(f"actuator model file {p} does not exist") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ModelFileError(f"cannot read actuator model file {p}: {exc}") from None
-    except json.JSONDecodeError as exc:
-        raise ModelFileError(f"actuator model file {p} is not valid JSON: {exc}") from None
-    return parse_actuator(raw, source=str(p))
+    return parse_actuator(read_json(p, "actuator model file", ModelFileError), source=str(p))
 
 
 def parse_actuator(raw: object, source: str = "<data>") -> ActuatorFile:
     """Validate an already-parsed actuator document (see :func:`load_actuator`)."""
-    if not isinstance(raw, dict):
-        raise ModelFileError(f"{source}: an actuator model file must be a JSON object")
-    try:
-        return ActuatorFile.model_validate(raw)
-    except ValidationError as exc:
-        raise ModelFileError(f"{source}: {format_validation_error(exc)}") from None
-
-
-def format_validation_error(exc: ValidationError) -> str:
-    """One line per problem, each naming the field path."""
-    parts = []
-    for err in exc.errors():
-        loc = ".".join(str(x) for x in err["loc"]) or "document"
-        msg = err["msg"].removeprefix("Value error, ")
-        parts.append(f"{loc}: {msg}")
-    return "; ".join(parts)
+    return validate_document(raw, ActuatorFile, ModelFileError, source, "an actuator model file")

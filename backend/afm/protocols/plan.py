@@ -21,16 +21,15 @@ interlock) are not part of a protocol: they always hold.
 
 from __future__ import annotations
 
-import json
 import math
 from importlib import resources
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from afm.documents import read_json, validate_document
 from afm.errors import AFMError
-from afm.model.actuator import format_validation_error
 
 PROTOCOL_FORMAT = "afm-protocol/1"
 Signal = Literal[
@@ -264,13 +263,7 @@ def load_protocol(name_or_path: str | Path) -> Protocol:
         p = Path(s)
         if not p.suffix == ".json" and not p.exists():
             raise ProtocolError(f"unknown protocol {s!r}; presets: {', '.join(preset_protocols())}, or a .json file")
-    try:
-        raw = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise ProtocolError(f"protocol file {p} does not exist") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ProtocolError(f"cannot read protocol file {p}: {exc}") from None
-    return parse_protocol(raw, str(p))
+    return parse_protocol(read_json(p, "protocol file", ProtocolError), str(p))
 
 
 #: the mode each phase name of the product's own plans had before phases declared it (Protocols I-III, the
@@ -307,22 +300,16 @@ def migrate_protocol(raw: dict) -> dict:
 
 
 def parse_protocol(raw: object, source: str = "protocol") -> Protocol:
-    if not isinstance(raw, dict):
-        raise ProtocolError(f"{source}: a protocol must be a JSON object")
-    raw = migrate_protocol(raw)
-    phases = raw.get("phases")
-    unsaid = (
-        [ph.get("name") for ph in phases if isinstance(ph, dict) and "mode" not in ph]
-        if isinstance(phases, list)
-        else []
-    )
-    if unsaid:
-        modes = ", ".join(PhaseMode.__args__)
-        raise ProtocolError(
-            f'{source}: phase(s) {", ".join(map(repr, unsaid))} declare no mode: give each a "mode", the operator '
-            f"mode while it runs (one of {modes})"
-        )
-    try:
-        return Protocol.model_validate(raw)
-    except ValidationError as exc:
-        raise ProtocolError(f"{source}: {format_validation_error(exc)}") from None
+    """Validate an already-parsed protocol (files without phase modes migrated first, :func:`migrate_protocol`)."""
+    if isinstance(raw, dict):
+        raw = migrate_protocol(raw)
+        phases = raw.get("phases")
+        unsaid = [ph.get("name") for ph in phases if isinstance(ph, dict) and "mode" not in ph] if isinstance(
+            phases, list
+        ) else []  # fmt: skip
+        if unsaid:
+            raise ProtocolError(
+                f'{source}: phase(s) {", ".join(map(repr, unsaid))} declare no mode: give each a "mode", the '
+                f"operator mode while it runs (one of {', '.join(PhaseMode.__args__)})"
+            )
+    return validate_document(raw, Protocol, ProtocolError, source, "a protocol")

@@ -9,16 +9,15 @@ hold, so modes above Nyquist are sampled, not approximated.
 
 from __future__ import annotations
 
-import json
 import math
 from importlib import resources
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from afm.documents import read_json, validate_document
 from afm.errors import ModelFileError
-from afm.model.actuator import format_validation_error
 
 SIM_FORMAT = "afm-sim/1"
 
@@ -200,19 +199,8 @@ def default_sim_path() -> Path:
 def load_sim_config(path: str | Path | None = None) -> SimConfig:
     """Read and validate simulation settings (default: every effect on)."""
     p = Path(path) if path is not None else default_sim_path()
-    try:
-        raw = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise ModelFileError(f"simulation settings file {p} does not exist") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ModelFileError(f"cannot read simulation settings {p}: {exc}") from None
-    return parse_sim_config(raw, str(p))
+    return parse_sim_config(read_json(p, "simulation settings file", ModelFileError), str(p))
 
 
 def parse_sim_config(raw: object, source: str = "simulation settings") -> SimConfig:
-    if not isinstance(raw, dict):
-        raise ModelFileError(f"{source}: must be a JSON object")
-    try:
-        return SimConfig.model_validate(raw)
-    except ValidationError as exc:
-        raise ModelFileError(f"{source}: {format_validation_error(exc)}") from None
+    return validate_document(raw, SimConfig, ModelFileError, source, "simulation settings")

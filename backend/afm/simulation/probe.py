@@ -129,7 +129,6 @@ References
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, replace
 from importlib import resources
@@ -138,10 +137,10 @@ from typing import Literal
 
 import numba
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from afm.documents import read_json, validate_document
 from afm.errors import ModelFileError
-from afm.model.actuator import format_validation_error
 
 PROBE_FORMAT = "afm-probe/1"
 
@@ -372,15 +371,7 @@ def load_probe(path: str | Path | None = None) -> ProbeParams:
         offending field.
     """
     p = Path(path) if path is not None else default_probe_path()
-    try:
-        raw = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise ModelFileError(f"probe file {p} does not exist") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ModelFileError(f"cannot read probe file {p}: {exc}") from None
-    except json.JSONDecodeError as exc:
-        raise ModelFileError(f"probe file {p} is not valid JSON: {exc}") from None
-    return parse_probe(raw, source=str(p))
+    return parse_probe(read_json(p, "probe file", ModelFileError), source=str(p))
 
 
 def parse_probe(raw: object, source: str = "<data>") -> ProbeParams:
@@ -403,12 +394,7 @@ def parse_probe(raw: object, source: str = "<data>") -> ProbeParams:
         ``raw`` is not a JSON object or a field is missing, unknown or
         inconsistent; the message starts with ``source`` and names the field.
     """
-    if not isinstance(raw, dict):
-        raise ModelFileError(f"{source}: a probe file must be a JSON object")
-    try:
-        return ProbeParams.model_validate(raw)
-    except ValidationError as exc:
-        raise ModelFileError(f"{source}: {format_validation_error(exc)}") from None
+    return validate_document(raw, ProbeParams, ModelFileError, source, "a probe file")
 
 
 # --- forces -------------------------------------------------------------------

@@ -79,7 +79,6 @@ from afm.targets.protocol import (
     Land,
     LoopStatsMsg,
     Ping,
-    ProtocolError,
     Refused,
     Retract,
     SafetyUpload,
@@ -92,6 +91,7 @@ from afm.targets.protocol import (
     Telemetry,
     Upload,
     VersionMismatch,
+    WireError,
     decode,
     encode,
     pack_array,
@@ -401,12 +401,12 @@ class _Session(FrameSender):
             if callable(msg):
                 msg = msg()
             frame = encode(msg)
-        except (ProtocolError, TypeError, ValueError) as exc:  # a bug on this side: log it, keep the link
+        except (WireError, TypeError, ValueError) as exc:  # a bug on this side: log it, keep the link
             log.error("cannot encode a message: %s", exc)
             return True
         return self._send_frame(frame, "the backend")
 
-    def error(self, exc: ProtocolError) -> None:
+    def error(self, exc: WireError) -> None:
         """Tell the backend what was wrong with its frame (reliable queue once established)."""
         msg = Error(id=exc.request_id, code=exc.code, message=str(exc)[:2000])
         if self.established:
@@ -432,11 +432,11 @@ class _Session(FrameSender):
             payloads = recv_payloads(self.sock, self.decoder, HANDSHAKE_TIMEOUT_S)
             obj = decode(payloads[0])
             if obj.get("type") != "hello":
-                raise ProtocolError(f"the first message must be 'hello', got {obj['type']!r}", "handshake")
+                raise WireError(f"the first message must be 'hello', got {obj['type']!r}", "handshake")
             if obj.get("protocol") != PROTOCOL_VERSION:
                 raise VersionMismatch(obj.get("protocol"))
             hello = parse(obj, {"hello": BackendHello})
-        except ProtocolError as exc:
+        except WireError as exc:
             self._send_now(Error(id=None, code=exc.code, message=str(exc)[:2000]))
             log.warning("handshake with %s refused: %s", self.peer, exc)
             return False
@@ -481,7 +481,7 @@ class _Session(FrameSender):
     def _handle(self, payload: bytes) -> None:
         try:
             msg = parse(decode(payload), TO_TARGET)
-        except ProtocolError as exc:
+        except WireError as exc:
             self.errors += 1
             log.warning("invalid message from %s: %s", self.peer, exc)
             self.error(exc)
@@ -493,7 +493,7 @@ class _Session(FrameSender):
         elif isinstance(msg, Bye):
             self.close("the backend left ('bye')", orderly=True)
         elif isinstance(msg, BackendHello):
-            self.error(ProtocolError("'hello' was already exchanged on this connection", "handshake"))
+            self.error(WireError("'hello' was already exchanged on this connection", "handshake"))
         else:
             try:
                 self.commands.put_nowait(msg)

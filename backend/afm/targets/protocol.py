@@ -70,7 +70,7 @@ Name = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.
 Text = Annotated[str, Field(max_length=2000)]
 
 
-class ProtocolError(AFMError):
+class WireError(AFMError):
     """A frame or message that breaks ``afm-target/1``; ``code`` is the wire error code."""
 
     def __init__(self, message: str, code: str = "invalid", request_id: int | None = None):
@@ -79,14 +79,19 @@ class ProtocolError(AFMError):
         self.request_id = request_id
 
 
-class FrameTooLarge(ProtocolError):
+#: the former name of :class:`WireError`, kept for code written against it (``afm.protocols.ProtocolError`` is the
+#: plans' error: a plan that cannot run as written)
+ProtocolError = WireError
+
+
+class FrameTooLarge(WireError):
     """A frame header announcing more than the receiver's limit: the stream cannot be trusted any more."""
 
     def __init__(self, size: int, limit: int):
         super().__init__(f"frame of {size} bytes exceeds the limit of {limit} bytes", "too_large")
 
 
-class VersionMismatch(ProtocolError):
+class VersionMismatch(WireError):
     """The peer speaks another protocol version."""
 
     def __init__(self, theirs: object):
@@ -140,13 +145,13 @@ def encode(msg: BaseModel | Mapping[str, Any], max_frame_bytes: int = MAX_FRAME_
 
     Raises
     ------
-    ProtocolError
+    WireError
         The encoded message is larger than ``max_frame_bytes`` (code ``too_large``).
     """
     body = msg.model_dump() if isinstance(msg, BaseModel) else msg
     payload = msgpack.packb(body, use_bin_type=True, default=_default)
     if len(payload) > max_frame_bytes:
-        raise ProtocolError(f"message of {len(payload)} bytes exceeds the frame limit {max_frame_bytes}", "too_large")
+        raise WireError(f"message of {len(payload)} bytes exceeds the frame limit {max_frame_bytes}", "too_large")
     return HEADER.pack(len(payload)) + payload
 
 
@@ -194,17 +199,17 @@ def decode(payload: bytes) -> dict[str, Any]:
 
     Raises
     ------
-    ProtocolError
+    WireError
         Not msgpack, trailing bytes, not a map, or no ``type`` (code ``malformed``).
     """
     try:
         obj = msgpack.unpackb(payload, raw=False, strict_map_key=True, ext_hook=_no_ext, use_list=True)
     except Exception as exc:  # msgpack raises several unrelated types (ExtraData, FormatError, StackError, ...)
-        raise ProtocolError(f"frame is not one msgpack map: {type(exc).__name__}: {exc}", "malformed") from None
+        raise WireError(f"frame is not one msgpack map: {type(exc).__name__}: {exc}", "malformed") from None
     if not isinstance(obj, dict):
-        raise ProtocolError(f"a message must be a msgpack map, got {type(obj).__name__}", "malformed")
+        raise WireError(f"a message must be a msgpack map, got {type(obj).__name__}", "malformed")
     if not isinstance(obj.get("type"), str):
-        raise ProtocolError("a message needs a string 'type'", "malformed", _request_id(obj))
+        raise WireError("a message needs a string 'type'", "malformed", _request_id(obj))
     return obj
 
 
@@ -218,14 +223,14 @@ def parse(obj: Mapping[str, Any], kinds: Mapping[str, type[BaseModel]]) -> BaseM
 
     Raises
     ------
-    ProtocolError
+    WireError
         Unknown type (``unknown_type``) or invalid fields (``invalid``), naming the first problem;
         ``request_id`` carries the message's id when it had a valid one, so that the refusal can be matched.
     """
     kind = obj.get("type")
     model = kinds.get(kind) if isinstance(kind, str) else None
     if model is None:
-        raise ProtocolError(
+        raise WireError(
             f"unknown message type {kind!r} (expected one of {', '.join(sorted(kinds))})",
             "unknown_type",
             _request_id(obj),
@@ -233,7 +238,7 @@ def parse(obj: Mapping[str, Any], kinds: Mapping[str, type[BaseModel]]) -> BaseM
     try:
         return model.model_validate(obj)
     except ValidationError as exc:
-        raise ProtocolError(f"invalid {kind!r} message: {_first_problem(exc)}", "invalid", _request_id(obj)) from None
+        raise WireError(f"invalid {kind!r} message: {_first_problem(exc)}", "invalid", _request_id(obj)) from None
 
 
 def _first_problem(exc: ValidationError) -> str:

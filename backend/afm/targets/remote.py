@@ -66,7 +66,6 @@ from afm.targets.protocol import (
     FrameTooLarge,
     Land,
     Ping,
-    ProtocolError,
     Refused,
     Retract,
     SafetyUpload,
@@ -80,6 +79,7 @@ from afm.targets.protocol import (
     Telemetry,
     Upload,
     VersionMismatch,
+    WireError,
     decode,
     encode,
     parse,
@@ -287,7 +287,7 @@ class _Link(FrameSender):
     def _send(self, msg: BaseModel) -> bool:
         try:
             frame = encode(msg)
-        except ProtocolError as exc:
+        except WireError as exc:
             log.error("cannot send %s: %s", type(msg).__name__, exc)
             return True
         return self._send_frame(frame, "the target")
@@ -507,7 +507,7 @@ class RemoteTarget:
         try:
             return SwitchInfo.model_validate(r["switch"]) if r.get("switch") is not None else None
         except (KeyError, ValidationError) as exc:
-            raise ProtocolError(f"the target's answer to 'selector' is malformed: {exc}") from None
+            raise WireError(f"the target's answer to 'selector' is malformed: {exc}") from None
 
     def set_force_setpoint(self, delta_f_hz: float) -> float:
         """The force-control setpoint (Hz), as the target accepted it."""
@@ -551,7 +551,7 @@ class RemoteTarget:
         while not self._stop.is_set():
             try:
                 link = self._open()
-            except (OSError, ProtocolError) as exc:
+            except (OSError, WireError) as exc:
                 self._unreachable(exc)
                 self._stop.wait(delay)
                 delay = min(2 * delay, BACKOFF_S[1])
@@ -580,7 +580,7 @@ class RemoteTarget:
         ------
         OSError
             Unreachable, refused, reset or silent target.
-        ProtocolError
+        WireError
             The target refused the connection (busy, version mismatch) or answered something else than a hello.
         """
         sock = socket.create_connection((self._host, self._port), timeout=CONNECT_TIMEOUT_S)
@@ -592,9 +592,9 @@ class RemoteTarget:
             payloads = recv_payloads(sock, decoder, HANDSHAKE_TIMEOUT_S)
             obj = decode(payloads[0])
             if obj["type"] == "error":
-                raise ProtocolError(f"the target refused the connection: {obj.get('message')}", str(obj.get("code")))
+                raise WireError(f"the target refused the connection: {obj.get('message')}", str(obj.get("code")))
             if obj["type"] != "hello":
-                raise ProtocolError(f"the target answered {obj['type']!r} instead of 'hello'", "handshake")
+                raise WireError(f"the target answered {obj['type']!r} instead of 'hello'", "handshake")
             if obj.get("protocol") != PROTOCOL_VERSION:
                 raise VersionMismatch(obj.get("protocol"))
             hello = parse(obj, {"hello": TargetHello})
@@ -649,7 +649,7 @@ class RemoteTarget:
     def _dispatch(self, link: _Link, payload: bytes) -> None:
         try:
             msg = parse(decode(payload), TO_BACKEND)
-        except ProtocolError as exc:
+        except WireError as exc:
             link.bad_messages += 1
             self._counts["bad_messages"] += 1
             log.warning("invalid message from the target: %s", exc)
@@ -820,5 +820,5 @@ class RemoteTarget:
 def _number(r: dict, key: str, what: str) -> float:
     v = r.get(key)
     if not isinstance(v, int | float) or isinstance(v, bool):
-        raise ProtocolError(f"the target's answer to {what!r} lacks a number {key!r}: {r}")
+        raise WireError(f"the target's answer to {what!r} lacks a number {key!r}: {r}")
     return float(v)

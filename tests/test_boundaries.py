@@ -43,3 +43,11 @@ def test_the_numerical_floors_import_only_downward():
             if m.split(".")[:2] in (["afm", a] for a in above)
         ]
         assert not bad, f"afm.{floor} imports a floor above it: {bad}"
+
+
+def test_the_supervisor_knows_the_loop_only_through_its_seam():
+    # afm.protocols.loop is the one door: the supervisor runs plans on any Loop, not on the simulator's insides
+    path = ROOT / "backend" / "afm" / "protocols" / "supervisor.py"
+    found = [m for p, m in _imports(path.parent) if p == path]
+    assert "afm.protocols.loop" in found
+    assert not [m for m in found if m.startswith(("afm.simulation", "afm.targets"))], found

@@ -23,9 +23,21 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from afm.errors import AFMError
+from afm.protocols.loop import (
+    C_DF,
+    C_REF,
+    C_Z,
+    CRASHED,
+    EXITED,
+    N_COLS,
+    RAN,
+    SENSOR_FAULT,
+    SENSOR_OK,
+    Exit,
+    Loop,
+    SimulationDiverged,
+)
 from afm.protocols.plan import Action, Anchored, Condition, ExitRule, Phase, Protocol, Reference
-from afm.simulation import kernel as kn
-from afm.simulation.engine import Exit, SimulationDiverged, Simulator
 
 
 def _tune(design, data: np.ndarray, setpoint_hz: float, pll_time_constant_s: float) -> dict:
@@ -44,7 +56,7 @@ def _tune(design, data: np.ndarray, setpoint_hz: float, pll_time_constant_s: flo
 
     t0 = time.perf_counter()
     # the curve as the force PID sees it: from its output (controller 2's reference) to the measured Delta-f
-    z, df = data[:, kn.C_REF], data[:, kn.C_DF]
+    z, df = data[:, C_REF], data[:, C_DF]
     slope = local_slope(z, df, setpoint_hz)
     fp = design.spec.force_pid
     pid = tune_force_pid(
@@ -62,7 +74,7 @@ def _tune(design, data: np.ndarray, setpoint_hz: float, pll_time_constant_s: flo
         "ki_m_per_hz_s": pid.ki_m_per_hz_s,
         "slope_hz_per_m": slope,
         "setpoint_hz": float(setpoint_hz),
-        "max_slope_hz_per_m": piecewise_slopes(data[:, kn.C_Z], df).max_slope_hz_per_m,
+        "max_slope_hz_per_m": piecewise_slopes(data[:, C_Z], df).max_slope_hz_per_m,
         "pll_time_constant_s": float(pll_time_constant_s),
         "phase_margin_deg": pid.phase_margin_deg,
         "response_time_s": pid.response_time_s,
@@ -73,16 +85,6 @@ def _tune(design, data: np.ndarray, setpoint_hz: float, pll_time_constant_s: flo
 
 def _pid_scalars(pid: dict) -> dict:
     return {k: v for k, v in pid.items() if k != "schedule"}
-
-
-def bumpless_force_entry(sim: Simulator) -> None:
-    """Memory function of Fig. 20a without the proportional kick: the reference does not jump at the switch.
-
-    Call right after ``sim.set_force_control(True, ...)``: it starts the PID's
-    integrator at ``-kp e`` so that ``memory + kp e + integral`` equals the
-    stored reference on the first sample under force control.
-    """
-    sim.fs[kn.PID_I] = -sim.pid[0] * (sim.setpoint_hz - sim.delta_f_hz)
 
 
 #: how long the retracted state must hold before the safety rules re-arm (s): the PLL's output shows the Delta-f
@@ -167,7 +169,8 @@ class Supervisor:
 
     Parameters
     ----------
-    sim : Simulator
+    sim : Loop
+        The loop the plan runs on (:class:`afm.protocols.loop.Loop`: the simulator, or the emulator's).
     protocol : Protocol
     stop_before_force : bool
         Live operation: do not enter force-control phases by script; the
@@ -184,7 +187,7 @@ class Supervisor:
 
     def __init__(
         self,
-        sim: Simulator,
+        sim: Loop,
         protocol: Protocol,
         *,
         stop_before_force: bool = False,
@@ -313,7 +316,7 @@ class Supervisor:
             sp = s.delta_f_hz if phase.setpoint_hz == "current" else float(phase.setpoint_hz)
             s.set_force_control(True, sp)
             self.retune_for_setpoint(sp)  # the gains for this setpoint, then the integrator for them
-            bumpless_force_entry(s)
+            s.bumpless_force_entry()
         else:
             if s.force_on:
                 s.set_force_control(False)
@@ -364,7 +367,7 @@ class Supervisor:
             return
         # a static curve recorded slowly: 1 sample in 50 (1 kHz) is plenty, and keeps the tuning light
         data = np.vstack(rows)[::50]
-        if data[:, kn.C_DF].min() > 0.8 * self.sim.probe.contact_threshold_hz:
+        if data[:, C_DF].min() > 0.8 * self.sim.probe.contact_threshold_hz:
             self.emit("limit_hit", "the characterisation did not reach the force region: the PID keeps its tuning")
             return
         force = [p.setpoint_hz for p in self.protocol.phases if p.controller == "force"]
@@ -416,11 +419,8 @@ class Supervisor:
             self.retune_for_setpoint(self.sim.setpoint_hz)
 
     def _set_pid_gains(self, kp: float, ki: float, slope_hz_per_m: float) -> None:
-        """New gains without a jump of the reference: the integrator takes up the change of ``kp e``."""
-        s = self.sim
-        if s.force_on:
-            s.fs[kn.PID_I] += (s.pid[0] - kp) * s.fs[kn.PID_E]
-        s.set_pid(kp, ki, slope_hz_per_m)
+        """New gains without a jump of the reference (the loop's integrator takes up the change of ``kp e``)."""
+        self.sim.set_pid(kp, ki, slope_hz_per_m)
 
     def retune_for_setpoint(self, setpoint_hz: float, from_hz: float | None = None) -> bool:
         """Gain schedule on the measured curve: re-check the PID for a new setpoint (tens of microseconds).
@@ -521,13 +521,13 @@ class Supervisor:
                 raise
             left -= done
             self._take(rec.data)
-            if status == kn.RAN:
+            if status == RAN:
                 break
             idle_exits = idle_exits + 1 if done == 0 else 0
             if idle_exits > 100:
                 self.fault("the protocol switches phases without time passing (its exits contradict each other)")
                 continue
-            if status == kn.EXITED:
+            if status == EXITED:
                 self._on_exit(s.exit_index)
             else:
                 self.react(status)
@@ -536,11 +536,11 @@ class Supervisor:
 
     def react(self, status: int) -> None:
         """Handle a stop of the loop that happened outside :meth:`step` (a trip, a sensor fault, a re-arm)."""
-        if status == kn.CRASHED:
+        if status == CRASHED:
             self._on_trip()
-        elif status == kn.SENSOR_FAULT:
+        elif status == SENSOR_FAULT:
             self._on_sensor_fault()
-        elif status == kn.SENSOR_OK:
+        elif status == SENSOR_OK:
             self._on_rearm()
 
     def _on_trip(self) -> None:
@@ -678,7 +678,7 @@ class Supervisor:
         return self.result()
 
     def result(self) -> RunResult:
-        recs = np.vstack(self._blocks) if self._blocks else np.zeros((0, kn.N_COLS))
+        recs = np.vstack(self._blocks) if self._blocks else np.zeros((0, N_COLS))
         return RunResult(
             self.protocol.name,
             self.phase_names,

@@ -592,9 +592,21 @@ class Simulator:
         return float(self.fs[kn.SETPOINT])
 
     def set_pid(self, kp: float, ki: float, slope_hz_per_m: float | None = None) -> None:
+        """New force-PID gains. Under force control the integrator takes up the change of ``kp e``: no jump."""
+        if self.force_on:
+            self.fs[kn.PID_I] += (self.pid[0] - kp) * self.fs[kn.PID_E]
         self.pid[0], self.pid[1] = kp, ki
         if slope_hz_per_m is not None:
             self.pid_slope_hz_per_m = slope_hz_per_m
+
+    def bumpless_force_entry(self) -> None:
+        """Memory function of Fig. 20a without the proportional kick: the reference does not jump at the switch.
+
+        Call right after ``set_force_control(True, ...)``: it starts the PID's
+        integrator at ``-kp e`` so that ``memory + kp e + integral`` equals the
+        stored reference on the first sample under force control.
+        """
+        self.fs[kn.PID_I] = -self.pid[0] * (self.setpoint_hz - self.delta_f_hz)
 
     def coarse_step(self, direction: int = +1) -> bool:
         """One stick-slip step (``+1`` toward the sample). Refused while the fine stage is extended."""

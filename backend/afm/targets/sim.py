@@ -31,7 +31,7 @@ import numpy as np
 
 from afm.errors import AFMError
 from afm.protocols.plan import load_protocol
-from afm.protocols.supervisor import RETRACT_PHASES, Supervisor, bumpless_force_entry, sim_margins
+from afm.protocols.supervisor import RETRACT_PHASES, Supervisor, sim_margins
 from afm.protocols.sweep import cycles, sweep_center, sweep_protocol
 from afm.simulation import kernel as kn
 from afm.simulation.config import SimConfig, load_sim_config
@@ -287,7 +287,7 @@ class SimTarget:
             if position == "force":  # the gains for this setpoint, and no proportional kick at the switch
                 if self._tuner is not None:
                     self._tuner.retune_for_setpoint(self.sim.setpoint_hz)
-                bumpless_force_entry(self.sim)
+                self.sim.bumpless_force_entry()
             self.mode = "force_control" if position == "force" else "in_contact_region"
             self.selector = position
             self._advance(1)  # one sample under the new position: the voltage step it made

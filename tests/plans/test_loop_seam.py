@@ -1,0 +1,21 @@
+"""The supervisor's seam: the simulator is a Loop (every member the seam names, it has)."""
+
+from __future__ import annotations
+
+import inspect
+
+from afm.design import load_design
+from afm.protocols.loop import Loop
+from afm.simulation.engine import Simulator
+
+
+def test_the_simulator_has_every_member_the_loop_seam_names():
+    sim = Simulator(load_design())
+    names = set(Loop.__annotations__) | {n for n, _ in inspect.getmembers(Loop) if not n.startswith("_")}
+    assert names >= {"advance", "retract", "switch_to", "set_reference", "set_exits", "coarse_step", "z_m"}
+    assert not [n for n in sorted(names) if not hasattr(sim, n)]
+    # and the methods take what the seam says they take
+    for n in ("switch_to", "set_reference", "set_exits", "set_force_control", "set_pid", "advance", "coarse_step"):
+        assert list(inspect.signature(getattr(Loop, n)).parameters)[1:] == list(
+            inspect.signature(getattr(sim, n)).parameters
+        ), n

@@ -81,7 +81,7 @@ class ForceCurve:
         gui = tab.gui
         state = tab.model.state
         crash_hz = state.limits.crash_delta_f_hz if state is not None else None
-        self.title = gui.add_html("")
+        self._title = gui.add_html("")
         self.chart = gui.add_uplot(
             data=(_EMPTY, _EMPTY, _EMPTY),
             series=(
@@ -94,8 +94,26 @@ class ForceCurve:
             axes=(up.Axis(label="z (nm)"), up.Axis(label="Delta-f (Hz)", size=60)),
             height=260,
         )
-        self.metrics = gui.add_html("")
+        self._metrics = gui.add_html("")
         self._z_range: tuple[float, float] | None = None  # until the first curve: the whole fine travel
+
+    def label_recorded(self, sweep_id: str, n_points: int, summary: SweepSummary | None) -> None:
+        """Title and metrics of a recorded sweep's curve (its summary's metrics when known)."""
+        self._title.content = (
+            f'<div data-testid="curve-title" data-sweep="{html.escape(sweep_id)}" style="font-size:0.9em">'
+            f"Recorded {html.escape(sweep_id)} (detrended), {n_points} points</div>"
+        )
+        self._metrics.content = metrics_html(summary) if summary is not None else ""
+
+    def label_live(self, label: str | None, n_samples: int) -> None:
+        """Title of the live curve (the recording in progress or the last one)."""
+        self._title.content = (
+            f'<div data-testid="live-trace" data-n="{n_samples}" style="font-size:0.9em">Live: '
+            f"{html.escape(label or 'no recording yet')}, {n_samples} samples</div>"
+        )
+
+    def clear_metrics(self) -> None:
+        self._metrics.content = ""
 
     def show(self, z_nm: np.ndarray, approach: np.ndarray, retract: np.ndarray) -> None:
         z_range = nice_range(z_nm)
@@ -230,12 +248,7 @@ class SweepsPanel:
         if x.size >= 2:
             self._curve.show(x, a, r)
         self._showing_recorded = sweep_id
-        self._curve.title.content = (
-            f'<div data-testid="curve-title" data-sweep="{html.escape(sweep_id)}" style="font-size:0.9em">'
-            f"Recorded {html.escape(sweep_id)} (detrended), {x.size} points</div>"
-        )
-        summary = self._summaries.get(sweep_id)
-        self._curve.metrics.content = metrics_html(summary) if summary is not None else ""
+        self._curve.label_recorded(sweep_id, x.size, self._summaries.get(sweep_id))
 
     # --- every tick ---
     def refresh(self) -> None:
@@ -247,17 +260,14 @@ class SweepsPanel:
         trace = self._tab.model.trace
         if trace.generation != self._generation:  # a new recording: back to the live curve
             self._generation, self._showing_recorded = trace.generation, None
-            self._curve.metrics.content = ""
+            self._curve.clear_metrics()
         if self._showing_recorded is not None or trace.version == self._shown_version:
             return
         self._shown_version = trace.version
         x, a, r = trace.curves()
         if x.size >= 2:
             self._curve.show(x, a, r)
-        self._curve.title.content = (
-            f'<div data-testid="live-trace" data-n="{trace.n_samples}" style="font-size:0.9em">Live: '
-            f"{html.escape(trace.label or 'no recording yet')}, {trace.n_samples} samples</div>"
-        )
+        self._curve.label_live(trace.label, trace.n_samples)
 
 
 def add_force_curve(tab: Tab) -> ForceCurve:

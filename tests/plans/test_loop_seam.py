@@ -19,3 +19,21 @@ def test_the_simulator_has_every_member_the_loop_seam_names():
         assert list(inspect.signature(getattr(Loop, n)).parameters)[1:] == list(
             inspect.signature(getattr(sim, n)).parameters
         ), n
+
+
+def test_a_controller_made_by_hand_runs_in_place_of_the_documents():
+    from dataclasses import replace
+
+    import numpy as np
+    import pytest
+
+    from afm.design.document import controller_from_doc
+
+    doc = load_design()
+    c2 = controller_from_doc(doc.c2)
+    mine = Simulator(doc, controllers={"c2": replace(c2, Cc=0.5 * c2.Cc)})
+    theirs = Simulator(doc)
+    assert np.allclose(mine.discrete[0].Cc, theirs.discrete[0].Cc)  # c1 untouched
+    assert np.allclose(mine.discrete[1].Cc, 0.5 * theirs.discrete[1].Cc)
+    with pytest.raises(ValueError, match="may replace c1 and c2, not c3"):
+        Simulator(doc, controllers={"c3": c2})

@@ -65,11 +65,13 @@ def run_protocol(
     decimation: int = 1,
     max_time_s: float | None = None,
     crash_guard: bool = True,
+    controllers: dict | None = None,
 ) -> tuple[RunResult, dict]:
     """Run ``protocol`` on one model with the protocol's scenario; return the result and its summary.
 
     A diverging simulation is not an exception here: the run ends in state
     ``"diverged"`` with the message, and only the finite samples before it.
+    ``controllers`` run in place of the document's (see :class:`Simulator`).
 
     Raises
     ------
@@ -83,6 +85,7 @@ def run_protocol(
         decimation=decimation,
         compensators=compensators,
         crash_guard=crash_guard,
+        controllers=controllers,
     )
     sup = Supervisor(sim, protocol)
     try:

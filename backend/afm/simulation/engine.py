@@ -21,12 +21,14 @@ the rules and derives their numbers from the actuator.
 from __future__ import annotations
 
 import functools
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
 
 from afm.design.document import compensators_from_doc, controller_from_doc, model_from_doc
 from afm.errors import AFMError
+from afm.model.controller import Controller
 from afm.model.plant import PlantModel
 from afm.simulation import kernel as kn
 from afm.simulation.config import SimConfig, load_sim_config
@@ -284,6 +286,24 @@ class Simulator:
         False takes the crash guard (:mod:`afm.simulation.guard`) away, to
         test what the other safety rules do without it. Not a setting of any
         file or API: the product always runs with it.
+    controllers : mapping of str to Controller, optional
+        Controllers that run in place of the document's (``"c1"``, ``"c2"``),
+        e.g. one changed by hand in a notebook; the document's compensators,
+        force PID and limits stay.
+
+    Examples
+    --------
+    Controller 2 with twice the document's feedback gain, on the nominal model:
+
+    >>> from dataclasses import replace
+    >>> from afm.design import load_design
+    >>> from afm.design.document import controller_from_doc
+    >>> doc = load_design()
+    >>> c2 = controller_from_doc(doc.c2)
+    >>> hot = replace(c2, Cc=2 * c2.Cc, Dcy=2 * c2.Dcy)
+    >>> sim = Simulator(doc, controllers={"c2": hot})
+    >>> sim.discrete[1].order == c2.order
+    True
     """
 
     def __init__(
@@ -295,7 +315,11 @@ class Simulator:
         decimation: int = 1,
         compensators: bool = True,
         crash_guard: bool = True,
+        controllers: Mapping[str, Controller] | None = None,
     ):
+        unknown = set(controllers or {}) - set(CONTROLLERS)
+        if unknown:
+            raise ValueError(f"controllers may replace {' and '.join(CONTROLLERS)}, not {', '.join(sorted(unknown))}")
         self.design = design
         self.config = cfg = config or load_sim_config()
         self.model = model or model_from_doc(design.c2.nominal)
@@ -325,8 +349,12 @@ class Simulator:
         comps = compensators_from_doc(design)
         if not compensators:
             comps = {c: Compensator(f"none-{c}", c, 0.0, 0.0, ()) for c in CONTROLLERS}
+        given = dict(controllers or {})  # a controller made by hand runs in place of the document's
         self.load_controllers(
-            [discretise_controller(controller_from_doc(getattr(design, c)), comps[c], self.dt) for c in CONTROLLERS]
+            [
+                discretise_controller(given.get(c) or controller_from_doc(getattr(design, c)), comps[c], self.dt)
+                for c in CONTROLLERS
+            ]
         )
         pid = design.force_pid
         self.pid = np.array([pid.kp_m_per_hz, pid.ki_m_per_hz_s, pid.kd_m_s_per_hz])

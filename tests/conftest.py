@@ -28,13 +28,13 @@ def nominal(actuator):
 
 @pytest.fixture(scope="session")
 def paper_design():
-    """The design the product ships (tests/synthesis/test_default_design.py proves it is regenerated exactly)."""
+    """The design the product ships (tests/design/test_cli.py proves the paper preset regenerates it)."""
     return load_design()
 
 
 #: suites that only compute (no browser, no real-time loop to watch): their worker yields the CPU to the
 #: other's browser tests, whose software-rendered pages otherwise wait seconds for a slice of the two cores
-COMPUTE_SUITES = ("simulation", "synthesis", "studies")
+COMPUTE_SUITES = ("analysis", "design", "model", "simulation", "synthesis", "studies")
 COMPUTE_NICENESS = 5
 
 

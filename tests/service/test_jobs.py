@@ -103,7 +103,7 @@ def test_jobs_run_one_at_a_time_and_a_queued_one_can_be_cancelled(api):
 
 def test_a_design_job_reports_its_search_progress_until_done(service, api):
     # the paper's structure with a few search generations per iteration (the paper preset itself is
-    # synthesised and checked by tests/synthesis/test_cli.py; through the service it takes minutes while
+    # synthesised and checked by tests/design/test_cli.py; through the service it takes minutes while
     # the suite loads the machine, its worker being at low priority)
     reports = []
     service.app.state.jobs.add_progress_listener(lambda *a: reports.append(a))

@@ -1,7 +1,10 @@
 """The live loop through the real service: ``afm serve`` (uvicorn, simulated AFM) driven over HTTP and WebSocket.
 
-One service for the module (the tests build on each other: land, then force
-control, then sweep), in one xdist group so they share it.
+One service for the module, in one xdist group so they share it. Each test
+asks for the state it needs (``landed``, ``recorded_sweep``, ``retracted``)
+and gets there itself when the test before did not leave it there: any test
+runs alone (``pytest -k``), in any order; in the file's order nothing lands
+twice.
 """
 
 from __future__ import annotations
@@ -59,6 +62,58 @@ def op(service):
         yield c
 
 
+def _retract(op) -> dict:
+    op.post("/api/loop/retract", json={"reason": "test set-up"}).raise_for_status()
+    return wait_loop(op, lambda s: s["mode"] in ("retracted", "fault"), 30)
+
+
+@pytest.fixture
+def retracted(op) -> dict:
+    """The tip retracted (retracting it if it is not)."""
+    st = op.get("/api/loop").json()
+    return st if st["mode"] in ("retracted", "fault") else _retract(op)
+
+
+@pytest.fixture
+def landed(op) -> dict:
+    """The tip landed, controller 2 holding it in the force region (landing it if it is not)."""
+    st = op.get("/api/loop").json()
+    if st["mode"] == "in_contact_region":
+        return st
+    if st["mode"] == "force_control":
+        op.post("/api/loop/selector", json={"position": "controller2"}).raise_for_status()
+        return wait_loop(op, lambda s: s["mode"] == "in_contact_region", 10)
+    if st["mode"] not in ("retracted", "fault"):
+        _retract(op)
+    op.post("/api/loop/land", json={}).raise_for_status()
+    return wait_loop(op, lambda s: s["mode"] == "in_contact_region", 60)
+
+
+_SWEEP = {"omega_rad_s": 5.0, "amplitude_m": 150e-9, "cycles": 2}
+
+
+@pytest.fixture(scope="module")
+def _sweeps() -> dict:
+    return {}
+
+
+@pytest.fixture
+def recorded_sweep(request, op, _sweeps) -> tuple[str, dict]:
+    """A finished sweep of this service (``_SWEEP``; recorded once, landing first if needed): its id and summary."""
+    if "id" not in _sweeps:
+        request.getfixturevalue("landed")
+        r = op.post("/api/sweeps", json=_SWEEP)
+        assert r.status_code == 202, r.text
+        sid = r.json()["sweep_id"]
+        assert op.get(f"/api/sweeps/{sid}").json()["state"] == "running"
+        deadline = time.monotonic() + 30
+        while (s := op.get(f"/api/sweeps/{sid}").json())["state"] == "running":
+            assert time.monotonic() < deadline
+            time.sleep(0.2)
+        _sweeps.update(id=sid, summary=s)
+    return _sweeps["id"], _sweeps["summary"]
+
+
 def test_health_reports_the_running_simulated_loop(service):
     h = httpx.get(f"{service.url}/api/health").json()
     assert h["status"] == "ok" and h["target_kind"] == "sim" and h["target_online"]
@@ -82,7 +137,7 @@ def test_control_without_the_token_is_refused(service):
             assert "operator token required" in r.json()["detail"]
 
 
-def test_landing_reaches_the_contact_region_with_its_events(service, op):
+def test_landing_reaches_the_contact_region_with_its_events(service, op, retracted):
     msgs = run_in_own_loop(
         collect(
             service.url,
@@ -106,7 +161,8 @@ def test_landing_reaches_the_contact_region_with_its_events(service, op):
     assert st["delta_f_hz"] > st["limits"]["crash_delta_f_hz"]
 
 
-def test_a_second_operator_is_refused_while_the_first_holds_control(service):
+def test_a_second_operator_is_refused_while_the_first_holds_control(service, op):
+    op.post("/api/lease").raise_for_status()  # operator-1 holds control (taken or renewed)
     with service.client("operator-2") as other:
         r = other.post("/api/loop/selector", json={"position": "force"})
         assert r.status_code == 409 and "operator-1" in r.json()["detail"]
@@ -125,7 +181,7 @@ def test_a_second_operator_is_refused_while_the_first_holds_control(service):
         ("/api/loop/design", {"design_id": ""}, "design_id"),
     ],
 )
-def test_invalid_bodies_are_422_naming_the_field_and_the_loop_runs_on(service, op, path, body, field):
+def test_invalid_bodies_are_422_naming_the_field_and_the_loop_runs_on(service, op, landed, path, body, field):
     t1 = op.get("/api/loop").json()["time_s"]
     raw = json.dumps(body).replace('"NaN"', "NaN")
     r = op.post(path, content=raw, headers={"Content-Type": "application/json"})
@@ -137,7 +193,7 @@ def test_invalid_bodies_are_422_naming_the_field_and_the_loop_runs_on(service, o
     assert st["mode"] == "in_contact_region"
 
 
-def test_selector_to_force_control_and_back_is_bumpless(service, op):
+def test_selector_to_force_control_and_back_is_bumpless(service, op, landed):
     r = op.post("/api/loop/force-setpoint", json={"delta_f_hz": -0.2})
     assert r.status_code == 200 and r.json()["delta_f_hz"] == -0.2
     sw = op.post("/api/loop/selector", json={"position": "force"}).json()
@@ -152,21 +208,14 @@ def test_selector_to_force_control_and_back_is_bumpless(service, op):
     assert wait_loop(op, lambda s: s["mode"] == "in_contact_region", 5)["selector"] == "controller2"
 
 
-def test_a_design_cannot_be_loaded_while_landed(service, op):
+def test_a_design_cannot_be_loaded_while_landed(service, op, landed):
     r = op.post("/api/loop/design", json={"design_id": "paper-default"})
     assert r.status_code == 409 and "retracted" in r.json()["detail"]
     assert op.post("/api/loop/design", json={"design_id": "nope"}).status_code == 404
 
 
-def test_a_sweep_is_recorded_listed_and_downloaded_with_both_branches(service, op):
-    r = op.post("/api/sweeps", json={"omega_rad_s": 5.0, "amplitude_m": 150e-9, "cycles": 2})
-    assert r.status_code == 202, r.text
-    sid = r.json()["sweep_id"]
-    assert op.get(f"/api/sweeps/{sid}").json()["state"] == "running"
-    deadline = time.monotonic() + 30
-    while (s := op.get(f"/api/sweeps/{sid}").json())["state"] == "running":
-        assert time.monotonic() < deadline
-        time.sleep(0.2)
+def test_a_sweep_is_recorded_listed_and_downloaded_with_both_branches(service, op, recorded_sweep):
+    sid, s = recorded_sweep
     rate = SweepRequest.model_fields["record_rate_hz"].default  # the request left it at the default
     assert s["state"] == "done" and s["n_samples"] == pytest.approx(2 * 2 * math.pi / 5.0 * rate, rel=0.01)
     assert s["max_slope_hz_per_m"] < 0
@@ -185,18 +234,32 @@ def test_retract_needs_no_token_and_is_logged_with_its_origin(service, op):
     )
     assert r.status_code == 200 and r.json()["origin"].startswith("panic-button@")
     st = wait_loop(op, lambda s: s["mode"] == "retracted", 10)
-    assert st["online_controller"] == "c1"  # (the log is checked after the restart, below)
+    assert st["online_controller"] == "c1"
+
+    def logged() -> bool:  # the audit log is written by the store's writer: poll, never assume its timing
+        events = op.get("/api/events", params={"kind": "retract"}).json()["events"]
+        return any(e["origin"].startswith("panic-button@") and "test stop" in e["message"] for e in events)
+
+    deadline = time.monotonic() + 30
+    while not logged():
+        assert time.monotonic() < deadline, "the retract is not in the audit log after 30 s"
+        time.sleep(0.1)
 
 
-def test_the_loop_design_and_the_sweeps_survive_a_restart(service, op):
+def test_the_loop_design_and_the_sweeps_survive_a_restart(service, op, recorded_sweep):
+    sid, _ = recorded_sweep
+    r = httpx.post(  # an operator's stop, whose origin and reason the log must keep across the restart
+        f"{service.url}/api/loop/retract", json={"reason": "test stop"}, headers={"X-AFM-Client": "panic-button"}
+    )
+    assert r.status_code == 200
+    wait_loop(op, lambda s: s["mode"] == "retracted", 10)
     assert op.post("/api/loop/design", json={"design_id": "paper-default"}).status_code == 200
-    sweeps = op.get("/api/sweeps").json()
-    csv_before = op.get(f"/api/sweeps/{sweeps[0]['sweep_id']}.csv").text
+    csv_before = op.get(f"/api/sweeps/{sid}.csv").text
     service.process.terminate()
     service.process.wait(20)
     with serve_cli(service.data_dir) as again, again.client("reader") as c:
         assert c.get("/api/loop").json()["design_id"] == "paper-default"
-        assert c.get(f"/api/sweeps/{sweeps[0]['sweep_id']}.csv").text == csv_before
+        assert c.get(f"/api/sweeps/{sid}.csv").text == csv_before
     from afm.store import Store
 
     store = Store.open(service.data_dir / "afm.sqlite3")

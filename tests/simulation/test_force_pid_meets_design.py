@@ -202,6 +202,14 @@ def grid_runs(paper_design, sim_default, grid, shared):
 
 def test_setpoint_steps_meet_the_design_on_every_grid_model(grid_runs):
     assert len(grid_runs) == 90
+    for key in ("up", "down"):  # the README's figures: pytest -s tests/simulation/test_force_pid_meets_design.py
+        ov = [r[key][0] for r in grid_runs]
+        rise = [r[key][1] for r in grid_runs]
+        print(
+            f"force PID {key}, 90 grid models: overshoot {100 * min(ov):.1f}-{100 * max(ov):.1f} %, "
+            f"rise {min(rise):.2f}-{max(rise):.2f} s; largest reference jump at entry "
+            f"{max(r['jump'] for r in grid_runs):.1e} m"
+        )
     for r in grid_runs:
         assert r["jump"] < 1e-9, r["label"]
         for key in ("up", "down"):

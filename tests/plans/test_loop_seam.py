@@ -3,8 +3,13 @@
 from __future__ import annotations
 
 import inspect
+from dataclasses import replace
+
+import numpy as np
+import pytest
 
 from afm.design import load_design
+from afm.design.document import controller_from_doc
 from afm.protocols.loop import Loop
 from afm.simulation.engine import Simulator
 
@@ -22,13 +27,6 @@ def test_the_simulator_has_every_member_the_loop_seam_names():
 
 
 def test_a_controller_made_by_hand_runs_in_place_of_the_documents():
-    from dataclasses import replace
-
-    import numpy as np
-    import pytest
-
-    from afm.design.document import controller_from_doc
-
     doc = load_design()
     c2 = controller_from_doc(doc.c2)
     mine = Simulator(doc, controllers={"c2": replace(c2, Cc=0.5 * c2.Cc)})

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import time
 import typing
+from importlib import resources
 
 import pytest
 
@@ -26,8 +27,6 @@ def _raw(name: str) -> dict:
 
 
 def test_every_bundled_plan_declares_the_mode_of_each_phase_in_its_file():
-    from importlib import resources
-
     for name in preset_protocols():
         raw = json.loads((resources.files("afm") / "data" / "protocols" / f"{name}.json").read_text())
         assert all("mode" in ph for ph in raw["phases"]), name  # in the file, not filled in by the migration

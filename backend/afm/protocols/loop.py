@@ -67,7 +67,7 @@ class Loop(Protocol):
     def u_v(self) -> float: ...
     @property
     def gap_m(self) -> float:
-        """The true gap: a simulator knows it, a real instrument reports NaN."""
+        """The true tip-sample gap: only a simulated loop knows it (events carry it as ``sim_gap_m``)."""
         ...
 
     @property

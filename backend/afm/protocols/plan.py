@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 from importlib import resources
 from pathlib import Path
-from typing import Literal
+from typing import Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -304,12 +304,14 @@ def parse_protocol(raw: object, source: str = "protocol") -> Protocol:
     if isinstance(raw, dict):
         raw = migrate_protocol(raw)
         phases = raw.get("phases")
-        unsaid = [ph.get("name") for ph in phases if isinstance(ph, dict) and "mode" not in ph] if isinstance(
-            phases, list
-        ) else []  # fmt: skip
+        unsaid = (
+            [p.get("name") for p in phases if isinstance(p, dict) and "mode" not in p]
+            if isinstance(phases, list)
+            else []
+        )
         if unsaid:
             raise ProtocolError(
                 f'{source}: phase(s) {", ".join(map(repr, unsaid))} declare no mode: give each a "mode", the '
-                f"operator mode while it runs (one of {', '.join(PhaseMode.__args__)})"
+                f"operator mode while it runs (one of {', '.join(get_args(PhaseMode))})"
             )
     return validate_document(raw, Protocol, ProtocolError, source, "a protocol")

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import datetime as _dt
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
 
 from afm.errors import AFMError
+from afm.model.controller import Controller
 from afm.model.plant import PlantModel
 from afm.protocols.plan import Protocol, load_protocol
 from afm.protocols.summary import CONTROLLER_NAMES, summarize
@@ -65,7 +67,7 @@ def run_protocol(
     decimation: int = 1,
     max_time_s: float | None = None,
     crash_guard: bool = True,
-    controllers: dict | None = None,
+    controllers: Mapping[str, Controller] | None = None,
 ) -> tuple[RunResult, dict]:
     """Run ``protocol`` on one model with the protocol's scenario; return the result and its summary.
 

@@ -50,6 +50,9 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+# compiled functions of other modules, inlined into the loop: numba's cache (cache=True) checks only this file's
+# time stamp, so after editing one of them delete backend/afm/simulation/__pycache__/kernel.*.nb* (a fresh
+# clone has no cache; numba/numba#8396 would extend the check)
 from afm.simulation.hysteresis import hysteresis_output
 from afm.simulation.probe import table_lookup
 from afm_shared.schemas.loop import (

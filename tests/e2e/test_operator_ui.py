@@ -46,7 +46,9 @@ def test_the_page_shows_the_operator_controls(safe_stack: Stack, browser):
     scene = ui.page.locator("canvas[data-engine]")
     expect(scene).to_be_hidden()
     ui.page.get_by_label("Show 3D view", exact=True).click()
-    expect(scene).to_be_visible()
+    # asked for, it appears; a software-rendered page compiling the scene's shaders on a loaded machine may take
+    # longer than the 5 s of expect's default before it redraws (measured once: > 5 s), so the wait is generous
+    expect(scene).to_be_visible(timeout=60_000)
 
 
 def land(ui: OperatorPage) -> None:

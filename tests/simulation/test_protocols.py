@@ -162,8 +162,10 @@ def test_the_switch_to_controller_2_alone_has_no_overshoot_and_no_vibration(prot
 
 
 def _protocol_ii_runs(design, config) -> list[dict]:
+    protocol, drift_hz_per_s = load_protocol("protocol-ii"), load_probe().drift_hz_per_s
+
     def one(_, model):
-        res, summary = run_protocol(design, load_protocol("protocol-ii"), model, config)
+        res, summary = run_protocol(design, protocol, model, config)
         r = res.records
         return {
             "label": model.label(),
@@ -172,7 +174,7 @@ def _protocol_ii_runs(design, config) -> list[dict]:
             "events": [e["kind"] for e in res.events],
             "min_df": float(r[:, kn.C_DF].min()),
             # what the contact threshold reads: the measured Delta-f less the drift bound since the zero (t = 0)
-            "min_df_drift_bound": float((r[:, kn.C_DF] - load_probe().drift_hz_per_s * r[:, kn.C_T]).min()),
+            "min_df_drift_bound": float((r[:, kn.C_DF] - drift_hz_per_s * r[:, kn.C_T]).min()),
             "min_gap": float(r[:, kn.C_GAP].min()),
             "crash_flag": bool(np.any(r[:, kn.C_FLAGS].astype(int) & kn.F_CRASH)),
             "saturated": summary["saturated"],

@@ -268,6 +268,9 @@ def test_one_backend_at_a_time(emu, raw_clients):
 
 @on_emu
 def test_before_any_upload_the_tip_is_held_retracted(emu, raw_clients, design):
+    # built before connecting: discretising takes a while on a loaded machine, and a connection that stays silent
+    # past the target's watchdog (0.5 s) is dropped (a fresh-clone run lost its link so, with a broken pipe)
+    wrong_rate = build_upload(design, "paper-default", 40000.0)
     c = raw_clients(emu.port)
     r = c.request(lambda i: Land(id=i))
     assert r["type"] == "refused" and "no design uploaded" in r["message"]
@@ -276,7 +279,6 @@ def test_before_any_upload_the_tip_is_held_retracted(emu, raw_clients, design):
     r = c.request(lambda i: Retract(id=i, origin="tests"))
     assert r["type"] == "ack" and r["result"]["retracted"] is True
     # an upload discretised at another rate than the hello's is refused, naming both rates
-    wrong_rate = build_upload(design, "paper-default", 40000.0)
     r = c.request(lambda i: wrong_rate.model_copy(update={"id": i}))
     assert r["type"] == "refused" and "40000 Hz" in r["message"] and "50000 Hz" in r["message"]
     assert not any(m["type"] in ("state", "telemetry") for m in c.seen)  # no loop, nothing streamed

@@ -24,6 +24,7 @@ from afm.simulation.engine import Simulator
 from afm.simulation.guard import CrashGuard, delta_f_estimator
 from afm.simulation.pll import pll_discrete
 from afm.simulation.probe import curve_landmarks, delta_f_table, load_probe
+from afm.studies.landings import false_trips, land_once
 from tests.parallel import map_runs
 
 pytestmark = pytest.mark.xdist_group("crash-guard")
@@ -81,6 +82,11 @@ def test_the_guard_is_derived_from_the_probe_and_leaves_room(paper_design, sim_d
     assert g.final_speed_m_per_s * p.pll_time_constant_s <= (g.threshold_gap_m - g.touch_gap_m) / 8 * 1.0001
     # controller 1 stops far slower than controller 2: it may enter unexplored ground only slower
     assert g.explore_speed_m_per_s[0] < g.explore_speed_m_per_s[1]
+    # the trip as far from a normal landing as the stop allows: twice the final approach during the estimate's
+    # latency left before touching, and at least 5 estimate sigmas beyond the threshold
+    reach = g.final_speed_m_per_s * g.estimator.latency_s
+    assert g.guard_gap_m == pytest.approx(g.touch_gap_m + 2 * reach, abs=0.02e-9)
+    assert g.guard_hz <= g.threshold_hz - 5 * g.estimator.noise_hz
 
 
 def test_a_probe_whose_curve_leaves_no_room_for_the_guard_is_refused():
@@ -177,6 +183,22 @@ def test_the_normal_landing_keeps_its_margin_on_the_90_grid_models(shared, paper
     # 61 nm/s, controller 2's +-1.5 nm dither on the 5 nm encoder and the noise. Read without the drift bound, the
     # threshold met on the sine's second excursion (16 s after the zero) left 3.96 nm on model 8
     assert m.min() >= 5.0 and np.median(m) >= 6.0
+    # how close each landing's estimate came to the trip level: printed, the room against a false trip
+    room = np.array([s["guard_room_hz"] for s in summaries])
+    print(f"room to the guard's trip level: min {room.min():.3f} median {np.median(room):.3f} Hz")
+    assert np.all(room > 0)
+
+
+def test_a_live_like_landing_reports_how_close_its_estimate_came_to_the_trip(paper_design, sim_default):
+    run = land_once(paper_design, sim_default, 5000)
+    g = Simulator(paper_design, config=sim_default).guard
+    print(f"live-like landing: {run['state']}, deepest estimate {run['delta_f_estimate_min_hz']:.3f} Hz")
+    assert run["state"] == "landed" and run["trip"] is None
+    # the landing's estimate went beyond the contact threshold (it trails the true curve less than the measurement)
+    # and stayed short of the trip level
+    assert g.guard_hz < run["delta_f_estimate_min_hz"] < g.threshold_hz
+    counted = false_trips([run], [run["delta_f_estimate_min_hz"] + 1e-3, g.guard_hz], g.guard_hz, 0.03)
+    assert [lv["reached"] for lv in counted["levels"]] == [1, 0]
 
 
 @pytest.mark.slow

@@ -127,6 +127,11 @@ def summarize(
             touch_gap_m = load_probe().periodic_contact_gap_m
         touch, true_min = float(touch_gap_m), rec_min_gap
     end = sim.retract_state() if sim is not None else None
+    # how close the estimate came to the guard's trip level (both read without the drift allowance): a landing's
+    # room against a false trip, in Hz (None: no simulator, or the guard never estimated)
+    room = None
+    if sim is not None and np.isfinite(sim.delta_f_estimate_min_hz):
+        room = float(sim.delta_f_estimate_min_hz - sim.guard.guard_hz)
     return {
         "protocol": res.protocol,
         "final_state": res.state,
@@ -140,6 +145,7 @@ def summarize(
         "min_delta_f_hz": float(df.min()),
         "min_gap_m": rec_min_gap,
         **margins(true_min, touch),
+        "guard_room_hz": room,
         "crash_limit_crossed": bool(np.any(flags & kn.F_CRASH)),
         "saturated": bool(np.any(flags & kn.F_SAT)),
         "detection_z_m": res.detection_z_m,

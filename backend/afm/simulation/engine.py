@@ -414,8 +414,10 @@ class Simulator:
         self.fs[kn.GAP_MIN] = np.inf
         self.fs[kn.Z_FROZEN] = np.inf
         self.fs[kn.Z_FELT] = np.inf
+        self.fs[kn.DF_EST_MIN] = np.inf
         self.coarse_refusal: str | None = None
-        for i in (kn.Y_STILL_T0, kn.DF_STILL_T0, kn.VALID_T0, kn.SAT_T0, kn.AMP_T0, kn.ENGAGE_T0, kn.RELEASE_T0):
+        timers = (kn.Y_STILL_T0, kn.DF_STILL_T0, kn.VALID_T0, kn.SAT_T0, kn.AMP_T0, kn.ENGAGE_T0, kn.RELEASE_T0)
+        for i in (*timers, kn.FREEZE_T0):  # not running: a first estimate at the freeze level waits its hold
             self.fs[i] = -1.0
         self.faults = _fault_table(cfg, self.dt)
 
@@ -500,7 +502,18 @@ class Simulator:
         return float(self.fs[kn.GAP_MIN])
 
     def reset_min_gap(self) -> None:
+        """Restart :attr:`min_gap_m` and :attr:`delta_f_estimate_min_hz`."""
         self.fs[kn.GAP_MIN] = np.inf
+        self.fs[kn.DF_EST_MIN] = np.inf
+
+    @property
+    def delta_f_estimate_min_hz(self) -> float:
+        """Deepest estimated true Delta-f less its drift allowance since the start or :meth:`reset_min_gap` (Hz).
+
+        The guard trips where this reaches :attr:`CrashGuard.guard_hz` (its level rises with the same allowance):
+        the distance between the two is a run's room against a false trip.
+        """
+        return float(self.fs[kn.DF_EST_MIN])
 
     @property
     def trip(self) -> str | None:

@@ -25,9 +25,11 @@ which they hold; ``docs/crash-guard.md`` has them with their numbers.
 3. **Freeze.** At an estimated Delta-f two estimate sigmas beyond the contact
    threshold nothing deeper than the present position may be explored until
    the probe has been back in free space: a plan that asks for more is held.
-4. **Trip.** At five sigmas beyond the threshold the loop retracts (a safety
-   trip, like the crash limit). Both levels move up by the drift the probe
-   file allows since Delta-f was last zeroed.
+4. **Trip.** Beyond the threshold by as much as the stop allows (the gap
+   where twice the final approach during the estimate's latency is left
+   before touching; at least five sigmas) the loop retracts (a safety trip,
+   like the crash limit). Both levels move up by the drift the probe file
+   allows since Delta-f was last zeroed.
 5. **Repulsion in every phase.** Once the probe has felt the sample, an
    estimated Delta-f at or above +0.5 Hz trips: only hard contact makes
    Delta-f positive there.
@@ -229,9 +231,17 @@ class CrashGuard:
         threshold before (the estimate's noise only makes the freeze come
         early, on the safe side).
     guard_gap_m, guard_hz : float
-        Rule 4's level, ``contact_threshold_hz - 5 sigma``, and its gap; a probe
-        whose curve puts it within the final approach's travel during the
-        estimate's latency of touching is refused.
+        Rule 4's level and its gap: as far beyond the contact threshold as the
+        stop allows, the gap where :attr:`guard_stop_factor` times the final
+        approach during the estimate's latency is left before touching, and
+        at least :attr:`guard_min_sigmas` estimate sigmas beyond the
+        threshold (a probe whose curve puts that level within one such
+        approach of touching is refused). Every estimate sigma further is
+        fewer false trips of a normal landing, whose true Delta-f ends near
+        the freeze level: on the bundled probe a guard at -0.545 Hz (near 5
+        sigmas) false-tripped 1 live-like Protocol III landing in 2000, the
+        level from the stop (-0.573 Hz, 5.8 sigmas) none of 2000
+        (:mod:`afm.studies.landings`, ``docs/crash-guard.md``).
     estimator : DeltaFEstimator
         Tuned to 1.5 times the PLL's output noise
         (:attr:`estimate_noise_factor`): quieter is slower.
@@ -282,6 +292,9 @@ class CrashGuard:
         step (a re-locked PLL): the estimate restarts at lock on the reading.
     freeze_s : float
         How long the estimate must stay at the freeze level: 1 ms.
+    guard_min_sigmas, guard_stop_factor : float
+        The least distance of the guard level beyond the threshold (estimate
+        sigmas) and the stop's margin (see :attr:`guard_hz`).
     """
 
     touch_gap_m: float
@@ -309,6 +322,8 @@ class CrashGuard:
     explored_decay_m_per_s: float = 1e-10
     repulsion_hz: float = 0.5
     estimate_noise_factor: float = 1.5
+    guard_min_sigmas: float = 5.0
+    guard_stop_factor: float = 2.0
 
     @classmethod
     def for_probe(
@@ -342,19 +357,24 @@ class CrashGuard:
         w = input_noise_std_hz if input_noise_std_hz > 0 else 1e-6
         est = delta_f_estimator(*pll, dt_s, w, max(factor * probe.noise_hz_rms, 1e-4))
         freeze_hz = probe.contact_threshold_hz - 2 * est.noise_hz
-        guard_hz = probe.contact_threshold_hz - 5 * est.noise_hz
-        freeze_gap, guard_gap = _gap_of(table, freeze_hz, touch, thr), _gap_of(table, guard_hz, touch, thr)
+        least_hz = probe.contact_threshold_hz - cls.guard_min_sigmas * est.noise_hz
         lag = probe.pll_time_constant_s
         final = (thr - touch) / (8 * lag)
         hold = cls.engage_hold_s
         explore = tuple((det - thr) / (2 * (est.latency_s + hold + s / 3)) for s in settling_s)
         reach = final * est.latency_s
-        if not guard_gap - reach > touch:
+        least_gap = _gap_of(table, least_hz, touch, thr)
+        if not least_gap - reach > touch:
             raise ValueError(
-                f"{probe.name}: the guard level {guard_hz:.3f} Hz (5 estimate sigmas below the contact threshold) is "
-                f"at {guard_gap * 1e9:.2f} nm, within {reach * 1e9:.2f} nm (the final approach during the estimate's "
-                f"latency) of touching at {touch * 1e9:.2f} nm: the curve leaves no room for the guard"
+                f"{probe.name}: the guard level {least_hz:.3f} Hz ({cls.guard_min_sigmas:g} estimate sigmas below the "
+                f"contact threshold) is at {least_gap * 1e9:.2f} nm, within {reach * 1e9:.2f} nm (the final approach "
+                f"during the estimate's latency) of touching at {touch * 1e9:.2f} nm: the curve leaves no room for "
+                "the guard"
             )
+        # as far beyond the threshold as the stop allows (fewer false trips of a normal landing): where twice the
+        # final approach during the estimate's latency is left before touching, but never shallower than the least
+        guard_hz = min(least_hz, _level_at(table, touch + cls.guard_stop_factor * reach))
+        freeze_gap, guard_gap = _gap_of(table, freeze_hz, touch, thr), _gap_of(table, guard_hz, touch, thr)
         return cls(
             touch_gap_m=touch,
             threshold_gap_m=thr,
@@ -428,6 +448,11 @@ def _max_output_step(phi: np.ndarray, gam: np.ndarray, c: np.ndarray) -> float:
         worst = max(worst, abs(y - y_prev))
         y_prev = y
     return worst
+
+
+def _level_at(table: DeltaFTable, gap_m: float) -> float:
+    """The static curve's Delta-f at ``gap_m`` (Hz)."""
+    return float(np.interp(gap_m, table.gaps_m, table.values_hz))
 
 
 def _gap_of(table: DeltaFTable, level_hz: float, touch: float, thr: float) -> float:

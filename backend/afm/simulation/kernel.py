@@ -90,7 +90,10 @@ T_ZERO = 44
 #: the shallowest position at which the probe has felt the sample (m, fine-stage coordinates, moved with every coarse
 #: step; +inf: never): a coarse step toward the sample may not bring it within the detection distance
 Z_FELT = 45
-N_FS = 46
+#: the deepest estimate less its drift allowance since the start or the last reset (Hz; +inf: none): how close a
+#: run came to the guard's trip level, which rises with the same allowance (the false-trip statistics of a landing)
+DF_EST_MIN = 46
+N_FS = 47
 #: time constant of Y_FILT (s): the encoder's 5 nm steps and 1 nm noise averaged, the stage's motion kept
 Y_FILT_TAU_S = 1e-3
 #: memory of that envelope (s): the measurement delay and the rise of the fundamental, with margin
@@ -407,6 +410,9 @@ def run(
                         for i in range(n_est):
                             est_e[i] = est_s[i] + est_K[i] * innov
                         fs[DF_EST] = est_e[est_i]
+                        e_net = fs[DF_EST] - gfp[G_DRIFT_HZ_PER_S] * (t - fs[T_ZERO])
+                        if e_net < fs[DF_EST_MIN]:
+                            fs[DF_EST_MIN] = e_net
                         for i in range(n_est):
                             acc = 0.0
                             for m in range(n_est):

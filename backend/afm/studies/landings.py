@@ -1,0 +1,113 @@
+"""False trips of the crash guard: how close normal landings bring its estimate to the trip level.
+
+The guard (:mod:`afm.simulation.guard`) trips on the *estimated* true
+Delta-f, a filter of the noisy PLL output (0.03 Hz rms for the bundled
+probe, correlated over milliseconds). A normal landing ends near the freeze
+level, so the estimate's noise sometimes reaches further: a false trip
+(the tip retracted, the landing to be redone). This study lands many times,
+as the live loop does (the loop idles a while, then Protocol III from the
+retracted state, each landing with its own noise), and records each
+landing's deepest estimate less its drift allowance
+(:attr:`afm.simulation.engine.Simulator.delta_f_estimate_min_hz`). Counting
+those beyond a level gives the false-trip rate a guard at that level would
+have had, for any level, from one set of landings.
+
+Usage::
+
+    python -m afm.studies.landings --n 2000 --seed 5000
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from afm.design.document import load_design
+from afm.protocols.plan import load_protocol
+from afm.protocols.supervisor import Supervisor
+from afm.simulation.config import SimConfig, load_sim_config
+from afm.simulation.engine import Simulator
+from afm_shared.schemas import DesignDocument
+
+#: the loop idles ``(seed % 7) x`` this long before each landing (s): landings start at other drift phases
+IDLE_STEP_S = 3.1
+
+
+def land_once(design: DesignDocument, config: SimConfig, seed: int) -> dict:
+    """One live-like Protocol III landing (idle, then land from retracted); its end and deepest estimate."""
+    sim = Simulator(design, None, config.model_copy(update={"seed": seed}))
+    sim.advance(round((seed % 7) * IDLE_STEP_S / sim.dt) + 10)
+    sim.reset_min_gap()
+    sup = Supervisor(sim, load_protocol("protocol-iii"), stop_before_force=True, keep_records=False)
+    sup.run(400.0)
+    return {
+        "seed": seed,
+        "state": sup.state,
+        "trip": sim.trip,
+        "min_gap_m": sim.min_gap_m,
+        "delta_f_estimate_min_hz": sim.delta_f_estimate_min_hz,
+    }
+
+
+def false_trips(landings: Sequence[dict], levels_hz: Sequence[float], guard_hz: float, noise_hz: float) -> dict:
+    """How many landings' deepest estimate reached each level (a guard there would have tripped them).
+
+    Examples
+    --------
+    >>> runs = [{"state": "landed", "delta_f_estimate_min_hz": v} for v in (-0.45, -0.5, -0.56)]
+    >>> false_trips(runs, [-0.55], guard_hz=-0.57, noise_hz=0.03)["levels"]
+    [{'level_hz': -0.55, 'sigmas_beyond_threshold': None, 'reached': 1, 'fraction': 0.3333333333333333}]
+    """
+    est = np.array([r["delta_f_estimate_min_hz"] for r in landings])
+    room = est - guard_hz
+    return {
+        "n": len(landings),
+        "landed": sum(r["state"] == "landed" for r in landings),
+        "guard_hz": guard_hz,
+        "estimate_noise_hz": noise_hz,
+        "deepest_estimate_hz": {"min": float(est.min()), "median": float(np.median(est)), "max": float(est.max())},
+        "room_to_guard_hz": {
+            "min": float(room.min()),
+            "p1": float(np.percentile(room, 1)),
+            "median": float(np.median(room)),
+        },
+        "levels": [
+            {
+                "level_hz": lvl,
+                "sigmas_beyond_threshold": None,
+                "reached": int((est <= lvl).sum()),
+                "fraction": float((est <= lvl).mean()),
+            }
+            for lvl in levels_hz
+        ],
+    }
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(prog="python -m afm.studies.landings", description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=2000, help="number of landings")
+    ap.add_argument("--seed", type=int, default=5000, help="seed of the first landing (one seed per landing)")
+    ap.add_argument("--threads", type=int, default=2, help="landings run side by side (the loop releases the GIL)")
+    a = ap.parse_args(argv)
+    if a.n < 1 or a.threads < 1:
+        ap.error("--n and --threads must be at least 1")
+    design, config = load_design(), load_sim_config()
+    sim = Simulator(design, config=config)
+    g = sim.guard
+    with ThreadPoolExecutor(a.threads) as ex:
+        landings = list(ex.map(lambda s: land_once(design, config, s), range(a.seed, a.seed + a.n)))
+    sigma = g.estimator.noise_hz
+    levels = [g.threshold_hz - k * sigma for k in (4.0, 4.5, 5.0)] + [g.guard_hz]
+    out = false_trips(landings, levels, g.guard_hz, sigma)
+    for row in out["levels"]:
+        row["sigmas_beyond_threshold"] = round((g.threshold_hz - row["level_hz"]) / sigma, 2)
+    print(json.dumps(out, indent=1))
+    return out
+
+
+if __name__ == "__main__":
+    main()

@@ -127,7 +127,7 @@ def tip_view(state: LoopState | None) -> TipView | None:
 
     >>> from afm_shared.schemas import SafetyLimits
     >>> lim = SafetyLimits(crash_delta_f_hz=-1.0, abort_abs_delta_f_hz=5.0, u_min_v=0.0, u_max_v=100.0,
-    ...                    fine_travel_m=1.5e-6, setpoint_min_hz=-0.8, setpoint_max_hz=-0.1)
+    ...                    fine_travel_m=1.5e-6, setpoint_min_hz=-0.4, setpoint_max_hz=-0.1)
     >>> st = LoopState(target_kind="sim", target_online=True, mode="in_contact_region", online_controller="c2",
     ...                selector="controller2", time_s=1.0, z_m=8.4e-7, z_ref_m=8.4e-7, delta_f_hz=-0.01, u_v=60.0,
     ...                coarse_position_m=0.0, force_setpoint_hz=-0.2, contact_detected=True,

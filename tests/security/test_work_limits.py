@@ -404,11 +404,12 @@ def openapi(service):
 def test_the_setpoint_range_is_in_the_schema_and_is_the_loops(service, api, openapi):
     field = openapi["components"]["schemas"]["ForceSetpointRequest"]["properties"]["delta_f_hz"]
     probe = load_probe()
-    assert (field["minimum"], field["maximum"]) == (0.8 * probe.crash_limit_hz, probe.detection_hz)
+    # the characterised region: deeper than the contact threshold the crash guard holds the tip back
+    assert (field["minimum"], field["maximum"]) == (probe.contact_threshold_hz, probe.detection_hz)
     limits = api.get("/api/loop").json()["limits"]
     assert (field["minimum"], field["maximum"]) == (limits["setpoint_min_hz"], limits["setpoint_max_hz"])
     # before: 0.0 was schema-valid and a 422; now the schema says what the loop takes
-    for value in (field["minimum"], -0.5, field["maximum"]):
+    for value in (field["minimum"], -0.25, field["maximum"]):
         r = api.post("/api/loop/force-setpoint", json={"delta_f_hz": value})
         assert r.status_code == 200 and r.json() == {"delta_f_hz": value}, r.text
     for value in (0.0, field["maximum"] + 1e-9, field["minimum"] - 1e-9):

@@ -173,6 +173,7 @@ def test_a_second_operator_is_refused_while_the_first_holds_control(service, op)
     [
         ("/api/loop/force-setpoint", {"delta_f_hz": "NaN"}, "delta_f_hz"),
         ("/api/loop/force-setpoint", {"delta_f_hz": -3.0}, "delta_f_hz"),  # beyond the crash limit
+        ("/api/loop/force-setpoint", {"delta_f_hz": -0.5}, "delta_f_hz"),  # beyond the characterised region
         ("/api/loop/force-setpoint", {"delta_f_hz": "low"}, "delta_f_hz"),
         ("/api/loop/selector", {"position": "sideways"}, "position"),
         ("/api/sweeps", {"omega_rad_s": 0.5, "amplitude_m": 1.0, "cycles": 2}, "amplitude_m"),

@@ -28,7 +28,7 @@ LIMITS = SafetyLimits(
     u_min_v=0.0,
     u_max_v=100.0,
     fine_travel_m=1.5e-6,
-    setpoint_min_hz=-0.8,
+    setpoint_min_hz=-0.4,
     setpoint_max_hz=-0.1,
 )
 

@@ -21,18 +21,18 @@ from afm.errors import AFMError
 from afm_shared.schemas import DesignDocument, LoopState, SweepRequest, SwitchInfo
 from afm_shared.schemas.loop import TELEMETRY_COLUMNS
 
-#: the deepest force setpoint is this fraction of the crash limit: a regulated tip dithers about its setpoint by the
-#: PLL's noise and the loop's transients, which must stay clear of the limit that retracts it
-SETPOINT_CRASH_FRACTION = 0.8
 
+def safe_setpoint_range(contact_threshold_hz: float, detection_hz: float) -> tuple[float, float]:
+    """Force setpoints the loop accepts (Hz): the region the landing characterised, contact threshold to detection.
 
-def safe_setpoint_range(crash_delta_f_hz: float, detection_hz: float) -> tuple[float, float]:
-    """Force setpoints the loop accepts (Hz): from ``SETPOINT_CRASH_FRACTION`` of the crash limit to detection.
+    Deeper than the contact threshold the landing measured nothing (the force PID is scheduled on that curve),
+    the crash guard holds the tip back (its freeze level is 2 estimate sigmas beyond the threshold) and its trip
+    is near (docs/crash-guard.md): a setpoint there could not be reached, or would retract the tip.
 
-    >>> safe_setpoint_range(-1.0, -0.1)
-    (-0.8, -0.1)
+    >>> safe_setpoint_range(-0.4, -0.1)
+    (-0.4, -0.1)
     """
-    return SETPOINT_CRASH_FRACTION * crash_delta_f_hz, detection_hz
+    return contact_threshold_hz, detection_hz
 
 
 class CommandRefused(AFMError):

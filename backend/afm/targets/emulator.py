@@ -272,8 +272,8 @@ class EmulatedLoop(SimTarget):
         return super()._call(then_snapshot, timeout)
 
     def setpoint_range(self) -> tuple[float, float]:
-        # the uploaded crash limit, not the probe file's
-        return safe_setpoint_range(self.sim.crash_df, self.sim.probe.detection_hz)
+        p = self.sim.probe
+        return safe_setpoint_range(p.contact_threshold_hz, p.detection_hz)
 
     def link_lost(self, reason: str) -> bool:
         """Watchdog: retract by the supervisor's retract sequence, as a fault. True when the tip had to move."""

@@ -805,7 +805,7 @@ class RemoteTarget:
     def _offline_state(self) -> LoopState:
         """What ``state()`` says before the target ever answered."""
         p, lim, d = self._probe, self.design.actuator["limits"], self.design
-        lo, hi = safe_setpoint_range(p.crash_limit_hz, p.detection_hz)
+        lo, hi = safe_setpoint_range(p.contact_threshold_hz, p.detection_hz)
         return LoopState(
             target_kind="tcp", target_online=False, mode="offline", online_controller="none", selector="controller2",
             design_id=self.design_id, design_name=d.name, time_s=0.0, z_m=0.0, z_ref_m=0.0, delta_f_hz=0.0, u_v=0.0,

@@ -307,9 +307,9 @@ class SimTarget:
         return self._call(go)
 
     def setpoint_range(self) -> tuple[float, float]:
-        """Safe Delta-f setpoints: between the crash limit (with margin) and the detection level."""
+        """Safe Delta-f setpoints: the characterised region, between the contact threshold and the detection level."""
         p = self.sim.probe
-        return safe_setpoint_range(p.crash_limit_hz, p.detection_hz)
+        return safe_setpoint_range(p.contact_threshold_hz, p.detection_hz)
 
     def set_force_setpoint(self, delta_f_hz: float) -> float:
         lo, hi = self.setpoint_range()
@@ -318,7 +318,7 @@ class SimTarget:
             if not lo <= delta_f_hz <= hi:
                 raise CommandRefused(
                     f"setpoint {delta_f_hz:g} Hz is outside the safe range {lo:.2f} .. {hi:.2f} Hz "
-                    "(between the crash limit and the detection level)"
+                    "(between the contact threshold and the detection level: the region the landing characterised)"
                 )
             old = self.sim.setpoint_hz
             self.sim.set_setpoint(delta_f_hz)

@@ -45,10 +45,10 @@ class SelectorRequest(_Msg):
     position: SelectorPosition
 
 
-#: the safe setpoint range of the shipped probe (``data/probe/akiyama.json``): from 0.8 x its crash limit
-#: (-1.0 Hz) to its detection level (-0.1 Hz), the range the targets enforce (``GET /api/loop`` ->
-#: limits.setpoint_min_hz/max_hz; a test keeps these equal to the shipped probe's)
-SETPOINT_MIN_HZ = -0.8
+#: the safe setpoint range of the shipped probe (``data/probe/akiyama.json``): from its contact threshold
+#: (-0.4 Hz, the deepest the landing characterises) to its detection level (-0.1 Hz), the range the targets
+#: enforce (``GET /api/loop`` -> limits.setpoint_min_hz/max_hz; a test keeps these equal to the shipped probe's)
+SETPOINT_MIN_HZ = -0.4
 SETPOINT_MAX_HZ = -0.1
 
 

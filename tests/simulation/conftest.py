@@ -82,7 +82,7 @@ def marks(probe) -> CurveLandmarks:
 
 @pytest.fixture(scope="session")
 def fine_travel(paper_design) -> float:
-    return float(paper_design.actuator["limits"]["fine_travel_m"])
+    return paper_design.actuator.limits.fine_travel_m
 
 
 @pytest.fixture(scope="session")

@@ -111,10 +111,10 @@ def test_the_hysteresis_local_slopes_span_the_papers_gain_uncertainty(paper_desi
     The box-wide operator set; the simulator gives each model its own, around its gain inside this box
     (test_distinct_plants.py).
     """
-    gain = paper_design.actuator["static_gain_m_per_v"]
+    gain = paper_design.actuator.static_gain_m_per_v
     hc = sim_default.hysteresis
-    h = prandtl_ishlinskii(gain["min"], gain["max"], hc.n_operators, hc.max_threshold_v)
-    assert (gain["min"], gain["max"]) == (12.4e-9, 32.4e-9)
+    h = prandtl_ishlinskii(gain.min, gain.max, hc.n_operators, hc.max_threshold_v)
+    assert (gain.min, gain.max) == (12.4e-9, 32.4e-9)
     assert h.slope_min == pytest.approx(12.4e-9, rel=1e-12) and h.slope_max == pytest.approx(32.4e-9, rel=1e-12)
     # measured along 0 -> 100 -> 0 -> 100 V in 0.01 V steps
     du = 0.01

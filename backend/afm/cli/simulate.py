@@ -80,7 +80,6 @@ def register(sub) -> None:
 
 def _models(spec: str, design, seed: int):
     from afm.design.document import model_from_doc, models_from_doc
-    from afm.model.actuator import parse_actuator
     from afm.model.grid import sample_box
 
     if spec == "nominal":
@@ -94,7 +93,7 @@ def _models(spec: str, design, seed: int):
             raise AFMError(f"--models {spec!r}: expected montecarlo:N with an integer N") from None
         if not 1 <= n <= 100000:
             raise AFMError(f"--models montecarlo:N needs 1 <= N <= 100000, got {n}")
-        return list(sample_box(parse_actuator(design.actuator), n, seed))
+        return list(sample_box(design.actuator, n, seed))
     raise AFMError(f"--models must be nominal, grid or montecarlo:N, got {spec!r}")
 
 
@@ -117,7 +116,7 @@ def run_simulate_cmd(args) -> int:
         raise AFMError(f"--out {args.out} exists and is not a folder")
     protocol = load_protocol(args.protocol)
     design = load_design(args.design)
-    protocol.check_travel(float(design.actuator["limits"]["fine_travel_m"]))
+    protocol.check_travel(design.actuator.limits.fine_travel_m)
     config = load_sim_config(args.sim)
     if args.linear:
         config = config.linear()

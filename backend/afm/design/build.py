@@ -387,7 +387,7 @@ def run_design(spec: DesignSpec, *, workers: int = 1, progress: Progress | None 
         name=spec.name,
         generator=f"afm {afm.__version__}",
         spec=spec,
-        actuator=params.model_dump(mode="json"),
+        actuator=params,
         models=[model_doc(m, i) for i, m in enumerate(grid)],
         c1=docs["c1"],
         c2=docs["c2"],

@@ -6,7 +6,6 @@ import numpy as np
 
 from afm.design.build import analyse
 from afm.design.document import controller_from_doc
-from afm.model.actuator import parse_actuator
 from afm.model.grid import sample_box
 from afm.model.plant import ModelSet
 from afm_shared.schemas import DesignDocument
@@ -81,7 +80,7 @@ def monte_carlo(doc: DesignDocument, n: int, seed: int, widen: float = 0.0, mode
         ``afm-montecarlo/1`` document: every model with its parameters,
         matrices and metrics, and per-controller summaries.
     """
-    params = parse_actuator(doc.actuator, "design actuator")
+    params = doc.actuator
     ms = models if models is not None else sample_box(params, n, seed, widen)
     ctls = {"c1": (doc.c1, doc.spec.c1.specs), "c2": (doc.c2, doc.spec.c2.specs)}
     if doc.hinf is not None:

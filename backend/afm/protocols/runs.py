@@ -165,7 +165,7 @@ def land_and_sweep(
     SimulationDiverged
         The simulation produced a non-finite value.
     """
-    fine = float(design.actuator["limits"]["fine_travel_m"])
+    fine = design.actuator.limits.fine_travel_m
     if req.center_m is not None:
         sweep_center(req, None, fine)  # a bad request is refused before anything runs
     sim = Simulator(design, model, config)

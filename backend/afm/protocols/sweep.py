@@ -559,7 +559,7 @@ def run_sweep(sim, req: SweepRequest, threshold_z_m: float | None, detection_z_m
     from afm.protocols.supervisor import Supervisor  # here: the supervisor imports the plan format too
     from afm.simulation import kernel as kn
 
-    step_m = float(sim.design.actuator["limits"].get("encoder_resolution_m", 2 * TOP_MARGIN_M))
+    step_m = sim.design.actuator.limits.encoder_resolution_m
     center = sweep_center(
         req,
         threshold_z_m,
@@ -658,7 +658,7 @@ def land_and_run_sweep(design, req: SweepRequest, config, model=None) -> SweepRu
     from afm.protocols.runs import land  # here: runs imports this module
     from afm.simulation.engine import Simulator
 
-    fine = float(design.actuator["limits"]["fine_travel_m"])
+    fine = design.actuator.limits.fine_travel_m
     if req.center_m is not None:
         sweep_center(req, None, fine)
     sim = Simulator(design, model, config)

@@ -38,7 +38,7 @@ from afm.simulation.hysteresis import hysteresis_for_gain, remanence_m
 from afm.simulation.pll import pll_discrete
 from afm.simulation.probe import DeltaFTable, ProbeParams, curve_landmarks, delta_f_table, ktf_hz_per_v, load_probe
 from afm.synthesis.compensator import Compensator
-from afm_shared.schemas import DesignDocument
+from afm_shared.schemas import ActuatorFile, DesignDocument
 
 CONTROLLERS = ("c1", "c2")
 SIGNALS = {
@@ -188,14 +188,14 @@ class SensorSupervision:
     position_jump_calm_v: float = 0.5
 
     @classmethod
-    def for_actuator(cls, actuator: dict) -> SensorSupervision:
-        """The rules for an actuator description (``DesignDocument.actuator``)."""
-        q = float(actuator["limits"]["encoder_resolution_m"])
-        gain = actuator["static_gain_m_per_v"]
-        f1 = min(float(a["fundamental_hz"]) for a in actuator["actuators"])
+    def for_actuator(cls, actuator: ActuatorFile) -> SensorSupervision:
+        """The rules for an actuator (``DesignDocument.actuator``)."""
+        q = actuator.limits.encoder_resolution_m
+        gain = actuator.static_gain_m_per_v
+        f1 = actuator.fundamental_range_hz[0]
         return cls(
-            slew_v_per_s=q * 2 * np.pi * f1 / (2 * float(gain["max"])),
-            stuck_dv_v=2 * q / float(gain["min"]),
+            slew_v_per_s=q * 2 * np.pi * f1 / (2 * gain.max),
+            stuck_dv_v=2 * q / gain.min,
             position_jump_m=20 * q,
         )
 
@@ -328,17 +328,17 @@ class Simulator:
             raise ValueError("decimation must be >= 1")
         self.decimation = decimation
         self.dt = cfg.dt_s
-        limits = design.actuator["limits"]
-        self.u_min, self.u_max = float(limits["u_min_v"]), float(limits["u_max_v"])
-        self.fine_travel = float(limits["fine_travel_m"])
-        self.quant = float(limits["encoder_resolution_m"]) if cfg.quantisation.enabled else 0.0
+        limits = design.actuator.limits
+        self.u_min, self.u_max = limits.u_min_v, limits.u_max_v
+        self.fine_travel = limits.fine_travel_m
+        self.quant = limits.encoder_resolution_m if cfg.quantisation.enabled else 0.0
         self._rng = np.random.default_rng(cfg.seed)
         # plant
         self.plant = discretise_plant(self.model, self.dt, cfg.true_delay.enabled)
         self.x = np.zeros(self.plant.Phi.shape[0])
         self.ring = np.zeros(max(4, int(np.ceil(self.plant.delay_samples)) + 4))
-        gmin = float(design.actuator["static_gain_m_per_v"]["min"])
-        gmax = float(design.actuator["static_gain_m_per_v"]["max"])
+        gmin = design.actuator.static_gain_m_per_v.min
+        gmax = design.actuator.static_gain_m_per_v.max
         hc = cfg.hysteresis  # this model's own hysteresis: its gain kept, its slopes around it, inside the box
         self.hyst = hysteresis_for_gain(
             self.model.static_gain_m_per_v, hc.slope_spread, gmin, gmax, hc.n_operators, hc.max_threshold_v,
@@ -897,7 +897,7 @@ def _guard_cached(
 def _guard(probe: ProbeParams, pll, noise_in: float, dt: float, design: DesignDocument) -> CrashGuard:
     """The crash guard of a probe and a design, derived once per probe, rate and settling times (~0.5 s)."""
     settling = (design.spec.c1.specs.settling_time_max_s, design.spec.c2.specs.settling_time_max_s)
-    encoder = float(design.actuator["limits"]["encoder_resolution_m"])
+    encoder = design.actuator.limits.encoder_resolution_m
     return _guard_cached(probe.model_dump_json(), float(dt), float(noise_in), settling, encoder)
 
 

@@ -33,7 +33,6 @@ import numpy as np
 
 from afm.design.build import analyse
 from afm.design.document import controller_from_doc, parse_design
-from afm.model.actuator import parse_actuator
 from afm.model.grid import box_corners, sample_box
 from afm.model.plant import ModelSet, actuator_model
 from afm.protocols.summary import spread
@@ -54,7 +53,7 @@ class ModelPoint:
 
 def study_sets(doc: DesignDocument, n: int, seed: int, widen: float) -> dict[str, list[ModelPoint]]:
     """The model sets of a study: random in the box, its corners, random beyond it."""
-    params = parse_actuator(doc.actuator, "design actuator")
+    params = doc.actuator
 
     def points(ms: ModelSet) -> list[ModelPoint]:
         return [ModelPoint(m.fundamental_hz, m.static_gain_m_per_v, m.delay_s) for m in ms]
@@ -74,7 +73,7 @@ def _analyse_chunk(doc_json: str, points: Sequence[ModelPoint], hybrid: bool, se
     Model ``k`` of the chunk runs with the noise seed ``run_seed(seed, first + k)``.
     """
     doc = parse_design(json.loads(doc_json), "study design")
-    params = parse_actuator(doc.actuator, "design actuator")
+    params = doc.actuator
     ms = ModelSet.of([actuator_model(params, p.fundamental_hz, p.static_gain_m_per_v, p.delay_s) for p in points])
     impl = doc.spec.implementation
     dt = 1.0 / impl.sample_rate_hz if impl.check_true_delay else None

@@ -158,7 +158,7 @@ def build_upload(
         for c in ("c1", "c2")
     }
     probe = probe or load_probe()
-    limits = design.actuator["limits"]
+    limits = design.actuator.limits
     pid = design.force_pid
     return Upload(
         id=request_id, mode=mode, design_id=design_id,
@@ -167,8 +167,7 @@ def build_upload(
         force_pid=ForcePidUpload(kp_m_per_hz=pid.kp_m_per_hz, ki_m_per_hz_s=pid.ki_m_per_hz_s,
                                  kd_m_s_per_hz=pid.kd_m_s_per_hz, slope_hz_per_m=pid.slope_hz_per_m),
         safety=SafetyUpload(crash_delta_f_hz=probe.crash_limit_hz, abort_abs_delta_f_hz=probe.abort_abs_hz,
-                            fine_travel_m=float(limits["fine_travel_m"]), u_min_v=float(limits["u_min_v"]),
-                            u_max_v=float(limits["u_max_v"])),
+                            fine_travel_m=limits.fine_travel_m, u_min_v=limits.u_min_v, u_max_v=limits.u_max_v),
         supervisor=SupervisorUpload(protocols=protocols if protocols is not None else bundled_protocols()),
     )  # fmt: skip
 
@@ -804,15 +803,15 @@ class RemoteTarget:
 
     def _offline_state(self) -> LoopState:
         """What ``state()`` says before the target ever answered."""
-        p, lim, d = self._probe, self.design.actuator["limits"], self.design
+        p, lim, d = self._probe, self.design.actuator.limits, self.design
         lo, hi = safe_setpoint_range(p.contact_threshold_hz, p.detection_hz)
         return LoopState(
             target_kind="tcp", target_online=False, mode="offline", online_controller="none", selector="controller2",
             design_id=self.design_id, design_name=d.name, time_s=0.0, z_m=0.0, z_ref_m=0.0, delta_f_hz=0.0, u_v=0.0,
             coarse_position_m=0.0, force_setpoint_hz=p.contact_threshold_hz, contact_detected=False,
             limits=SafetyLimits(crash_delta_f_hz=p.crash_limit_hz, abort_abs_delta_f_hz=p.abort_abs_hz,
-                                u_min_v=float(lim["u_min_v"]), u_max_v=float(lim["u_max_v"]),
-                                fine_travel_m=float(lim["fine_travel_m"]), setpoint_min_hz=lo, setpoint_max_hz=hi),
+                                u_min_v=lim.u_min_v, u_max_v=lim.u_max_v, fine_travel_m=lim.fine_travel_m,
+                                setpoint_min_hz=lo, setpoint_max_hz=hi),
             pid_slope_hz_per_m=d.force_pid.slope_hz_per_m, phase_names=[ph.name for ph in RETRACT_PHASES],
         )  # fmt: skip
 

@@ -346,7 +346,7 @@ class SimTarget:
                 raise CommandRefused(
                     f"a sweep needs the tip landed with controller 2 (now {self.mode.replace('_', ' ')}): land first"
                 )
-            fine = float(self.design.actuator["limits"]["fine_travel_m"])
+            fine = self.design.actuator.limits.fine_travel_m
             try:
                 center = sweep_center(
                     req,

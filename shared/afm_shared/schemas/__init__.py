@@ -1,5 +1,6 @@
 """Pydantic schemas shared by the backend, the UI and scripts."""
 
+from .actuator import ACTUATOR_FORMAT, ActuatorFile
 from .design_doc import (
     DESIGN_FORMAT,
     AnalysisSummaryDoc,
@@ -72,11 +73,13 @@ from .service import (
 
 __all__ = [
     "ACTUATOR_FILE_REFUSED",
+    "ACTUATOR_FORMAT",
     "CONTROLLER_CODES",
     "DESIGN_FORMAT",
     "SPEC_FORMAT",
     "SWEEP_CSV_COLUMNS",
     "SWEEP_RECORDED_COLUMNS",
+    "ActuatorFile",
     "ActuatorName",
     "AnalysisSummaryDoc",
     "AssignmentDoc",

@@ -13,6 +13,7 @@ import math
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from .actuator import ActuatorFile
 from .design_spec import DesignSpec
 
 DESIGN_FORMAT = "afm-design/1"
@@ -208,7 +209,7 @@ class DesignDocument(_Doc):
     name: str
     generator: str
     spec: DesignSpec
-    actuator: dict = Field(description="the afm-actuator/1 model file the grid was built from")
+    actuator: ActuatorFile = Field(description="the afm-actuator/1 model the grid was built from")
     models: list[GridModelDoc]
     c1: ControllerDoc
     c2: ControllerDoc

@@ -32,11 +32,30 @@ def _rss_mb(pid: int) -> float:
     return float("nan")
 
 
+def _serve(data: Path, max_telemetry_clients: int) -> None:
+    """``afm serve`` with another telemetry client cap (not an option of the command: a setting)."""
+    import uvicorn
+
+    from afm.cli.serve import _listen
+    from afm.service.app import create_app
+    from afm.service.settings import Settings
+
+    settings = Settings.from_env(host="127.0.0.1", port=0, data_dir=data, max_telemetry_clients=max_telemetry_clients)
+    sock = _listen(settings.host, settings.port)
+    app = create_app(settings, live_loop=True)
+    print(f"afm serve: http://127.0.0.1:{sock.getsockname()[1]} (API docs at /docs)", flush=True)
+    config = uvicorn.Config(app, ws_per_message_deflate=False, ws_max_size=65536, log_level="warning")
+    uvicorn.Server(config).run(sockets=[sock])
+
+
 class Backend:
-    def __init__(self, data: Path):
+    def __init__(self, data: Path, max_telemetry_clients: int | None = None):
         env = {k: v for k, v in os.environ.items() if not k.startswith("AFM_")}
+        args = [sys.executable, "-m", "afm.cli", "serve", "--port", "0", "--data", str(data)]
+        if max_telemetry_clients is not None:
+            args = [sys.executable, __file__, "--serve", str(data), str(max_telemetry_clients)]
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "afm.cli", "serve", "--port", "0", "--data", str(data)],
+            args,
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             text=True,
@@ -117,6 +136,30 @@ def telemetry(url: str, k: int, seconds: float = 10.0, rate_hz: float = 1000.0, 
     return out
 
 
+def scaling(clients: tuple[int, ...], seconds: float) -> list[dict]:
+    """Telemetry to k clients at 1 kHz with the cap out of the way: age of the oldest sample, loop misses."""
+    rows = []
+    with tempfile.TemporaryDirectory() as d:
+        b = Backend(Path(d), max_telemetry_clients=max(clients) + 8)
+        try:
+            time.sleep(2.0)
+            for k in clients:
+                before = b.health()["deadline_misses"]
+                res = asyncio.run(_clients(b.url, k, seconds, 1000.0))
+                lat = np.concatenate([np.array(x) for _, x, _ in res])
+                rows.append({
+                    "clients": k, "seconds": seconds, "rate_hz_min": min(n / seconds for n, _, _ in res),
+                    "age_p50_ms": float(np.percentile(lat, 50) * 1e3),
+                    "age_p95_ms": float(np.percentile(lat, 95) * 1e3),
+                    "age_p99_ms": float(np.percentile(lat, 99) * 1e3),
+                    "deadline_misses": b.health()["deadline_misses"] - before,
+                })  # fmt: skip
+                time.sleep(1.0)
+        finally:
+            b.stop()
+    return rows
+
+
 def misses_during_synthesis(b: Backend, seconds: float) -> dict:
     before = b.health()["deadline_misses"]
     h = {"Authorization": f"Bearer {b.token}", "X-AFM-Client": "bench"}
@@ -142,15 +185,21 @@ def main(quick: bool = False) -> dict:
             time.sleep(2.0)
             idle_rss = _rss_mb(b.proc.pid)
             tele = [
-                telemetry(b.url, k, seconds=4.0 if quick else 10.0, repeat=1 if quick else 3) for k in (1, 4, 8)
-            ]  # 8: the cap
+                telemetry(b.url, k, seconds=4.0 if quick else 10.0, repeat=1 if quick else 3) for k in (1, 8, 16)
+            ]  # 16: the cap
             synth = misses_during_synthesis(b, 20.0 if quick else 60.0)
         finally:
             b.stop()
-    res = {"backend_idle_rss_mb": idle_rss, "telemetry": tele, "synthesis": synth}
+    grow = scaling((1, 10, 16, 32, 50), 4.0 if quick else 8.0)
+    res = {"backend_idle_rss_mb": idle_rss, "telemetry": tele, "synthesis": synth, "telemetry_scaling": grow}
     write("service", res)
     return res
 
 
 if __name__ == "__main__":
-    print(json.dumps(main(quick="--quick" in sys.argv), indent=1))
+    if sys.argv[1:2] == ["--serve"]:
+        _serve(Path(sys.argv[2]), int(sys.argv[3]))
+    elif sys.argv[1:2] == ["--scaling"]:
+        print(json.dumps(scaling((1, 10, 16, 32, 50), 8.0), indent=1))
+    else:
+        print(json.dumps(main(quick="--quick" in sys.argv), indent=1))

@@ -74,6 +74,12 @@ def main() -> None:
             f"frame p50 {spread('latency_p50_ms', 'ms')}, p95 {spread('latency_p95_ms', 'ms')}, "
             f"p99 {spread('latency_p99_ms', 'ms')}; overflow {t['any_overflow']}"
         )
+    for g in v["telemetry_scaling"]:
+        say(
+            f"- telemetry scaling (cap raised), {g['clients']} client(s) at 1 kHz for {g['seconds']:.0f} s: slowest "
+            f"{g['rate_hz_min']:.0f} Hz, age of the oldest sample p50 {g['age_p50_ms']:.1f} ms, p95 "
+            f"{g['age_p95_ms']:.1f} ms, p99 {g['age_p99_ms']:.1f} ms; loop deadline misses {g['deadline_misses']}"
+        )
     y = v["synthesis"]
     say(
         f"- loop deadline misses (more than 5 ms behind real time) during {y['window_s']:.0f} s with a "

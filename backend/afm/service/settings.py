@@ -117,9 +117,9 @@ class Settings:
     max_telemetry_clients : int
         Telemetry WebSocket clients served at once; more are refused with
         HTTP 503 before the upgrade. Chosen so that the live loop keeps real
-        time with that many clients at 1 kHz: on 2 cores 10-25 such clients
-        were still served at 1 kHz with the loop at most 40 ms late, 50 were
-        not (GET /api/loop 37 ms median, 260 ms worst; ten times the misses).
+        time with that many clients at 1 kHz: on 2 cores, with each frame
+        encoded once per rate (``afm.service.fanout``), 16 clients cost the
+        loop 2-6 deadline misses in 8 s (1 idle), 32 clients 36-43 (README).
         The UI process holds one connection, whatever its number of tabs.
     """
 
@@ -137,7 +137,7 @@ class Settings:
     max_sweep_samples: int = 3_000_000
     job_time_limit_s: float = 600.0
     max_jobs_per_client: int = 4
-    max_telemetry_clients: int = 8
+    max_telemetry_clients: int = 16
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "data_dir", Path(self.data_dir))

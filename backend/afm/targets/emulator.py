@@ -54,7 +54,7 @@ from afm.protocols.plan import ProtocolError as PlanError
 from afm.simulation.config import SimConfig
 from afm.simulation.discrete import DiscreteController
 from afm.simulation.engine import Simulator
-from afm.targets.base import TELEMETRY_COLUMNS, CommandRefused, safe_setpoint_range
+from afm.targets.base import TELEMETRY_COLUMNS, CommandRefused
 from afm.targets.protocol import (
     CAPABILITIES,
     HANDSHAKE_TIMEOUT_S,
@@ -270,10 +270,6 @@ class EmulatedLoop(SimTarget):
             return result
 
         return super()._call(then_snapshot, timeout)
-
-    def setpoint_range(self) -> tuple[float, float]:
-        p = self.sim.probe
-        return safe_setpoint_range(p.contact_threshold_hz, p.detection_hz)
 
     def link_lost(self, reason: str) -> bool:
         """Watchdog: retract by the supervisor's retract sequence, as a fault. True when the tip had to move."""

@@ -1,11 +1,11 @@
 """``/ws/telemetry``: the live loop's samples, state and events, streamed.
 
-Per connection: a cursor into the loop's telemetry ring. Every frame period
-the connection takes what the loop wrote since, keeps one sample in
-``decimation`` (the client chooses the rate), and sends one columnar frame.
-The loop never waits for a client: one that falls more than the ring
-behind loses the oldest samples and the next frame says so (``overflow``,
-``dropped``); one whose socket does not take a frame within
+Per rate (the client chooses it: one sample in ``decimation``), one
+producer reads the loop's telemetry ring every frame period and encodes the
+columnar frame once for every client of that rate
+(:mod:`afm.service.fanout`). The loop never waits for a client: one that
+falls behind loses its oldest frames and its next frame says so
+(``overflow``, ``dropped``); one whose socket does not take a frame within
 ``SEND_TIMEOUT_S`` is dropped: it is sent nothing more, and its close frame
 (1008, saying why) follows what its socket still holds, should it read again.
 
@@ -34,15 +34,14 @@ from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect
 from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 
+from afm.service.fanout import FRAME_PERIOD_S, fanout_for
 from afm_shared.schemas import StateMsg, TelemetryConfig, TelemetryHello
 
 router = APIRouter(tags=["telemetry"])
 
-FRAME_PERIOD_S = 0.025
 STATE_PERIOD_S = 0.1
 SEND_TIMEOUT_S = 2.0
 MAX_CLIENT_MESSAGE = 4096
-MAX_ROWS_PER_FRAME = 20000
 MAX_CLIENT_ERRORS = 20
 CLIENT_MESSAGES_PER_S = 20.0
 CLIENT_MESSAGE_BURST = 50.0
@@ -92,18 +91,17 @@ async def _stream(ws: WebSocket, rate_hz: float) -> None:
         return
     hub = app.state.events
     events = hub.subscribe()
-    loop_rate = target.stats().loop_rate_hz
-    dec = _decimation(loop_rate, rate_hz)
-    ring = target.telemetry
-    cursor = ring.head
-    seq = 0
-    dropped_since = 0
+    fanout = fanout_for(app.state, target)
+    loop_rate = fanout.loop_rate_hz
+    sub = fanout.subscribe(_decimation(loop_rate, rate_hz))
+
+    async def send_text(text: str) -> None:
+        await asyncio.wait_for(ws.send_text(text), SEND_TIMEOUT_S)
 
     async def send(obj: dict) -> None:
-        await asyncio.wait_for(ws.send_text(json.dumps(obj, allow_nan=False)), SEND_TIMEOUT_S)
+        await send_text(json.dumps(obj, allow_nan=False))
 
     async def receive() -> None:
-        nonlocal dec
         errors, tokens, last = 0, CLIENT_MESSAGE_BURST, time.monotonic()
         while True:
             msg = await ws.receive()
@@ -128,7 +126,7 @@ async def _stream(ws: WebSocket, rate_hz: float) -> None:
                     where = ".".join(str(x) for x in e["loc"]) or "message"
                     problem = f"not a telemetry config: {where}: {e['msg']}"
                 else:
-                    dec = _decimation(loop_rate, cfg.rate_hz)
+                    fanout.move(sub, _decimation(loop_rate, cfg.rate_hz))
                     continue
             errors += 1
             if errors > MAX_CLIENT_ERRORS:
@@ -143,37 +141,19 @@ async def _stream(ws: WebSocket, rate_hz: float) -> None:
     reader = asyncio.create_task(receive())
     close_code, close_reason = 1000, ""
     try:
+        dec = sub.decimation
         hello = TelemetryHello(loop_rate_hz=loop_rate, rate_hz=loop_rate / dec, decimation=dec, state=target.state())
         await send(hello.model_dump(mode="json"))
         next_state = 0.0
         while not reader.done():
-            head_wall = ring.head_wall_time
-            rows, cursor, dropped = ring.read(cursor, MAX_ROWS_PER_FRAME)
-            dropped_since += dropped
-            if rows.shape[0]:
-                first = cursor - rows.shape[0]
-                # keep the samples whose global index is a multiple of the decimation: consistent frames
-                keep = rows[(-first) % dec :: dec]
-                if keep.shape[0]:
-                    seq += 1
-                    frame = {
-                        "type": "samples", "seq": seq, "first_sample": first + (-first) % dec,
-                        "dt_s": dec / loop_rate, "send_time": time.time(), "sample_wall_time": head_wall,
-                        "overflow": dropped_since > 0,
-                        "dropped": dropped_since, "t_s": keep[:, 0].tolist(), "z_m": keep[:, 1].tolist(),
-                        "z_ref_m": keep[:, 2].tolist(), "delta_f_hz": keep[:, 3].tolist(),
-                        "u_v": keep[:, 4].tolist(), "controller": keep[:, 5].astype(int).tolist(),
-                        "phase": keep[:, 6].astype(int).tolist(), "flags": keep[:, 7].astype(int).tolist(),
-                    }  # fmt: skip
-                    await send(frame)
-                    dropped_since = 0
+            for text in await sub.take(FRAME_PERIOD_S):
+                await send_text(text)
             while not events.empty():
                 await send(events.get_nowait())
             now = time.monotonic()
             if now >= next_state:
                 next_state = now + STATE_PERIOD_S
                 await send(state_msg())
-            await asyncio.sleep(FRAME_PERIOD_S)
     except TimeoutError:
         # stalled: drop it, the loop and the others go on. Say why: a plain close (1000, no reason)
         # reached a client that read again as if the stream had ended normally
@@ -182,6 +162,7 @@ async def _stream(ws: WebSocket, rate_hz: float) -> None:
     except (WebSocketDisconnect, RuntimeError):
         pass  # the client left
     finally:
+        fanout.unsubscribe(sub)
         hub.unsubscribe(events)
         reader.cancel()
         with contextlib.suppress(BaseException):

@@ -1,0 +1,62 @@
+"""Telemetry fan-out: one encoding per rate for every client, each client's own count of what it lost."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+
+import numpy as np
+
+from afm.service.fanout import FRAME_PERIOD_S, MAX_QUEUED_FRAMES, Subscription, TelemetryFanout, _Frame
+from afm.targets.base import TelemetryRing
+from afm_shared.schemas.loop import TELEMETRY_COLUMNS, TelemetryFrame
+
+
+def _rows(first: int, n: int) -> np.ndarray:
+    rows = np.zeros((n, len(TELEMETRY_COLUMNS)))
+    rows[:, 0] = (first + np.arange(n)) * 2e-5  # t_s
+    rows[:, 3] = -0.1  # delta_f_hz
+    return rows
+
+
+def test_clients_of_one_rate_get_the_same_samples_and_their_own_sequence():
+    async def run():
+        ring = TelemetryRing(1 << 14)
+        fan = TelemetryFanout(ring, 50_000.0)
+        a, b, slow = fan.subscribe(1), fan.subscribe(1), fan.subscribe(10)
+        written = 0
+        got = {id(s): [] for s in (a, b, slow)}
+        for _ in range(8):
+            ring.append(_rows(written, 997))  # not a multiple of the decimation: frames must still line up
+            written += 997
+            await asyncio.sleep(2 * FRAME_PERIOD_S)
+            for s in (a, b, slow):
+                got[id(s)] += [json.loads(t) for t in await s.take(0.0)]
+        for s in (a, b, slow):
+            fan.unsubscribe(s)
+        return got[id(a)], got[id(b)], got[id(slow)]
+
+    fa, fb, fslow = asyncio.run(run())
+    assert fa and len(fa) == len(fb)
+    for x, y in zip(fa, fb, strict=True):
+        TelemetryFrame.model_validate(x)  # the schema the clients read
+        assert {k: v for k, v in x.items() if k != "send_time"} == {k: v for k, v in y.items() if k != "send_time"}
+    assert [f["seq"] for f in fa] == list(range(1, len(fa) + 1))
+    # the other rate: one sample in ten, at global indices that are multiples of ten, none lost
+    assert all(f["first_sample"] % 10 == 0 for f in fslow)
+    samples = [i for f in fslow for i in range(f["first_sample"], f["first_sample"] + 10 * len(f["t_s"]), 10)]
+    assert samples == list(range(samples[0], samples[0] + 10 * len(samples), 10))
+    assert not any(f["overflow"] for f in fa + fslow)
+
+
+def test_a_client_that_falls_behind_loses_its_oldest_frames_and_is_told_how_many_samples():
+    async def run():
+        sub = Subscription(1)
+        for i in range(MAX_QUEUED_FRAMES + 3):
+            sub.push(_Frame(json.dumps({"first_sample": 100 * i, "t_s": [0.0] * 100})[1:], 100))
+        return [json.loads(t) for t in await sub.take(0.0)]
+
+    frames = asyncio.run(run())
+    assert len(frames) == MAX_QUEUED_FRAMES
+    assert frames[0]["first_sample"] == 300 and frames[0]["overflow"] and frames[0]["dropped"] == 300
+    assert not frames[1]["overflow"] and frames[1]["dropped"] == 0

@@ -10,6 +10,7 @@ import numpy as np
 from afm.service.fanout import FRAME_PERIOD_S, MAX_QUEUED_FRAMES, Subscription, TelemetryFanout, _Frame
 from afm.targets.base import TelemetryRing
 from afm_shared.schemas.loop import TELEMETRY_COLUMNS, TelemetryFrame
+from tests.aio import run_in_own_loop
 
 
 def _rows(first: int, n: int) -> np.ndarray:
@@ -20,32 +21,42 @@ def _rows(first: int, n: int) -> np.ndarray:
 
 
 def test_clients_of_one_rate_get_the_same_samples_and_their_own_sequence():
+    async def until(sub: Subscription, frames: list, samples: int) -> None:
+        # as long as the producer needs, whatever the machine's load: frames arrive every period
+        for _ in range(2000):
+            if sum(len(f["t_s"]) for f in frames) >= samples:
+                return
+            frames += [json.loads(t) for t in await sub.take(FRAME_PERIOD_S)]
+        raise AssertionError(f"{samples} samples not delivered: {sum(len(f['t_s']) for f in frames)}")
+
     async def run():
         ring = TelemetryRing(1 << 14)
         fan = TelemetryFanout(ring, 50_000.0)
         a, b, slow = fan.subscribe(1), fan.subscribe(1), fan.subscribe(10)
-        written = 0
-        got = {id(s): [] for s in (a, b, slow)}
-        for _ in range(8):
-            ring.append(_rows(written, 997))  # not a multiple of the decimation: frames must still line up
-            written += 997
-            await asyncio.sleep(2 * FRAME_PERIOD_S)
-            for s in (a, b, slow):
-                got[id(s)] += [json.loads(t) for t in await s.take(0.0)]
+        await asyncio.sleep(0)  # the producers start, their cursors at the ring's head
+        for k in range(8):  # 997 rows a block: not a multiple of the decimation, frames must still line up
+            ring.append(_rows(997 * k, 997))
+            await asyncio.sleep(FRAME_PERIOD_S)
+        fa, fslow = [], []
+        await until(a, fa, 8 * 997)
+        await until(slow, fslow, len(range(0, 8 * 997, 10)))
+        # the producer hands each frame to every client of its rate at once: b holds what a was given
+        fb = [json.loads(t) for t in await b.take(0.0)]
         for s in (a, b, slow):
             fan.unsubscribe(s)
-        return got[id(a)], got[id(b)], got[id(slow)]
+        return fa, fb, fslow
 
-    fa, fb, fslow = asyncio.run(run())
-    assert fa and len(fa) == len(fb)
+    fa, fb, fslow = run_in_own_loop(run())
+    assert len(fa) == len(fb) > 0
     for x, y in zip(fa, fb, strict=True):
         TelemetryFrame.model_validate(x)  # the schema the clients read
         assert {k: v for k, v in x.items() if k != "send_time"} == {k: v for k, v in y.items() if k != "send_time"}
     assert [f["seq"] for f in fa] == list(range(1, len(fa) + 1))
+    assert [i for f in fa for i in range(f["first_sample"], f["first_sample"] + len(f["t_s"]))] == list(range(8 * 997))
     # the other rate: one sample in ten, at global indices that are multiples of ten, none lost
     assert all(f["first_sample"] % 10 == 0 for f in fslow)
     samples = [i for f in fslow for i in range(f["first_sample"], f["first_sample"] + 10 * len(f["t_s"]), 10)]
-    assert samples == list(range(samples[0], samples[0] + 10 * len(samples), 10))
+    assert samples == list(range(0, 8 * 997, 10))
     assert not any(f["overflow"] for f in fa + fslow)
 
 
@@ -56,7 +67,7 @@ def test_a_client_that_falls_behind_loses_its_oldest_frames_and_is_told_how_many
             sub.push(_Frame(json.dumps({"first_sample": 100 * i, "t_s": [0.0] * 100})[1:], 100))
         return [json.loads(t) for t in await sub.take(0.0)]
 
-    frames = asyncio.run(run())
+    frames = run_in_own_loop(run())
     assert len(frames) == MAX_QUEUED_FRAMES
     assert frames[0]["first_sample"] == 300 and frames[0]["overflow"] and frames[0]["dropped"] == 300
     assert not frames[1]["overflow"] and frames[1]["dropped"] == 0

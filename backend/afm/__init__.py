@@ -69,9 +69,11 @@ def synthesise(spec: str | DesignSpec = "paper", *, workers: int = 1) -> DesignD
 
     Examples
     --------
-    >>> doc = afm.synthesise("paper")  # doctest: +SKIP
-    >>> doc.name  # doctest: +SKIP
-    'paper'
+    The paper preset (about 25 s on two cores), saved where ``afm serve`` or
+    ``afm design --out`` would read it::
+
+        doc = afm.synthesise("paper")
+        afm.design.save_design(doc, "paper.json")
     """
     from pathlib import Path
 
@@ -219,10 +221,11 @@ def sweep(
 
     Examples
     --------
-    >>> import afm
-    >>> csv, figures = afm.sweep(0.5, 40e-9, 1)  # about 5 s  # doctest: +SKIP
-    >>> csv.splitlines()[0]  # doctest: +SKIP
-    '# afm approach/retract curve (format afm-sweep-csv/1)'
+    A 40 nm sine at 0.5 rad/s (about 5 s: the landing, then 12.6 s of
+    simulated sweep), written as the CSV the UI downloads::
+
+        csv, figures = afm.sweep(0.5, 40e-9, 1)
+        Path("curve.csv").write_text(csv)
     """
     from afm.design import load_design
     from afm.protocols.runs import land_and_sweep

@@ -96,3 +96,52 @@ def unstable_design(paper_design):
     raw["c2"]["Cc"] = [[v * k for v in raw["c2"]["Cc"][0]]]
     raw["c2"]["Dcy"] = [[raw["c2"]["Dcy"][0][0] * k]]
     return parse_design(raw, "destabilised design")
+
+
+def _protocol_ii_grid_runs(design, config) -> list[dict]:
+    """Protocol II on the 90 grid models, every effect on, each model with its own noise seed, every sample.
+
+    One study for the suite: the protocol tests read its events and extremes, the crash-guard tests its
+    margins (the same runs: ``run_seed(1, i)``, as ``afm simulate protocol-ii --models grid``).
+    """
+    import numpy as np
+
+    from afm.design.document import models_from_doc
+    from afm.protocols import load_protocol
+    from afm.protocols.runs import run_protocol, run_seed
+    from afm.simulation import kernel as kn
+    from tests.parallel import map_runs
+
+    protocol, drift_hz_per_s = load_protocol("protocol-ii"), load_probe().drift_hz_per_s
+
+    def one(i, model):
+        run_cfg = config.model_copy(update={"seed": run_seed(1, i)})
+        res, summary = run_protocol(design, protocol, model, run_cfg)
+        r = res.records
+        return {
+            "label": model.label(),
+            "state": summary["final_state"],
+            "final_state": summary["final_state"],
+            "message": summary["message"],
+            "events": [e["kind"] for e in res.events],
+            "min_df": float(r[:, kn.C_DF].min()),
+            # what the contact threshold reads: the measured Delta-f less the drift bound since the zero (t = 0)
+            "min_df_drift_bound": float((r[:, kn.C_DF] - drift_hz_per_s * r[:, kn.C_T]).min()),
+            "min_gap": float(r[:, kn.C_GAP].min()),
+            "crash_flag": bool(np.any(r[:, kn.C_FLAGS].astype(int) & kn.F_CRASH)),
+            "saturated": summary["saturated"],
+            "max_jump": summary["max_switch_jump_v"],
+            "n_rows": r.shape[0],
+            "duration": summary["duration_s"],
+            "margin_m": summary["margin_m"],
+            "touched": summary["touched"],
+            "guard_room_hz": summary["guard_room_hz"],
+        }
+
+    return map_runs(one, models_from_doc(design))
+
+
+@pytest.fixture(scope="session")
+def protocol_ii_grid(paper_design, sim_default, shared) -> list[dict]:
+    """Protocol II on the 90 grid models (computed once per suite, whichever worker asks first)."""
+    return shared.get("protocol-ii-grid", lambda: _protocol_ii_grid_runs(paper_design, sim_default))

@@ -169,11 +169,8 @@ def test_protocol_ii_without_its_contact_exit_never_touches_on_monte_carlo_draws
 
 
 @pytest.mark.slow
-def test_the_normal_landing_keeps_its_margin_on_the_90_grid_models(shared, paper_design, sim_default, grid_models):
-    summaries = shared.get(
-        "guard-ii-normal-grid",
-        lambda: run_on(paper_design, load_protocol("protocol-ii"), grid_models, sim_default, max_time_s=30.0),
-    )
+def test_the_normal_landing_keeps_its_margin_on_the_90_grid_models(protocol_ii_grid):
+    summaries = protocol_ii_grid  # the suite's one Protocol II grid study (tests/simulation/conftest.py)
     m = margins_nm(summaries)
     print(
         f"Protocol II landing, 90 grid models: margin min {m.min():.2f} median {np.median(m):.2f} max {m.max():.2f} nm"

@@ -17,7 +17,6 @@ from afm.protocols.runs import land, run_protocol
 from afm.protocols.summary import phase_segments, step_metrics
 from afm.simulation import kernel as kn
 from afm.simulation.engine import Simulator
-from afm.simulation.probe import load_probe
 from tests.parallel import map_runs
 
 # its tests share expensive runs (module fixtures, `shared`): one worker runs them in turn, the other
@@ -161,34 +160,9 @@ def test_the_switch_to_controller_2_alone_has_no_overshoot_and_no_vibration(prot
 # --- Protocol II: landing with every effect on ---------------------------------------------------
 
 
-def _protocol_ii_runs(design, config) -> list[dict]:
-    protocol, drift_hz_per_s = load_protocol("protocol-ii"), load_probe().drift_hz_per_s
-
-    def one(_, model):
-        res, summary = run_protocol(design, protocol, model, config)
-        r = res.records
-        return {
-            "label": model.label(),
-            "state": summary["final_state"],
-            "message": summary["message"],
-            "events": [e["kind"] for e in res.events],
-            "min_df": float(r[:, kn.C_DF].min()),
-            # what the contact threshold reads: the measured Delta-f less the drift bound since the zero (t = 0)
-            "min_df_drift_bound": float((r[:, kn.C_DF] - drift_hz_per_s * r[:, kn.C_T]).min()),
-            "min_gap": float(r[:, kn.C_GAP].min()),
-            "crash_flag": bool(np.any(r[:, kn.C_FLAGS].astype(int) & kn.F_CRASH)),
-            "saturated": summary["saturated"],
-            "max_jump": summary["max_switch_jump_v"],
-            "n_rows": r.shape[0],
-            "duration": summary["duration_s"],
-        }
-
-    return map_runs(one, models_from_doc(design))
-
-
 @pytest.fixture(scope="module")
-def protocol_ii(paper_design, sim_default, shared):
-    return shared.get("protocol-ii", lambda: _protocol_ii_runs(paper_design, sim_default))
+def protocol_ii(protocol_ii_grid):
+    return protocol_ii_grid
 
 
 def test_the_default_settings_have_every_nonlinear_effect_on(sim_default):

@@ -22,7 +22,7 @@ run: setup
 test: setup
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/pytest -n 2 --dist loadgroup tests backend/afm shared/afm_shared frontend/afm_ui
+	$(BIN)/pytest -n 2 --dist loadgroup --durations=25 tests backend/afm shared/afm_shared frontend/afm_ui
 
 lint: setup
 	$(BIN)/ruff check .

@@ -26,7 +26,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from afm.targets.protocol import PROTOCOL_VERSION, BackendHello, FrameDecoder, Ping, decode, encode
+from afm.targets.wire import PROTOCOL_VERSION, BackendHello, FrameDecoder, Ping, decode, encode
 from tests.service.conftest import keep_lease_id
 
 #: process start-up is seconds on a quiet machine; CI machines are not always quiet

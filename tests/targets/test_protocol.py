@@ -18,7 +18,8 @@ from afm.design import load_design
 from afm.simulation.engine import Simulator
 from afm.targets.base import TELEMETRY_COLUMNS
 from afm.targets.emulator import relative_difference
-from afm.targets.protocol import (
+from afm.targets.remote import build_upload
+from afm.targets.wire import (
     HEADER,
     MAX_FRAME_BYTES,
     PROTOCOL_VERSION,
@@ -31,14 +32,13 @@ from afm.targets.protocol import (
     Land,
     Matrix,
     Ping,
-    ProtocolError,
     Retract,
     Telemetry,
+    WireError,
     decode,
     encode,
     parse,
 )
-from afm.targets.remote import build_upload
 
 from .conftest import emulator
 
@@ -71,7 +71,7 @@ def test_an_oversized_frame_is_refused_from_its_header():
     with pytest.raises(FrameTooLarge, match="2000 bytes exceeds the limit of 1024") as e:
         dec.feed(HEADER.pack(2000) + b"x" * 10)
     assert e.value.code == "too_large"
-    with pytest.raises(ProtocolError, match="exceeds the frame limit"):
+    with pytest.raises(WireError, match="exceeds the frame limit"):
         encode({"type": "x", "blob": b"\0" * 2048}, max_frame_bytes=1024)
 
 
@@ -88,7 +88,7 @@ def test_an_oversized_frame_is_refused_from_its_header():
     ids=["reserved-byte", "trailing", "array", "no-type", "int-key", "empty"],
 )
 def test_malformed_payloads_are_protocol_errors(payload, match):
-    with pytest.raises(ProtocolError, match=match) as e:
+    with pytest.raises(WireError, match=match) as e:
         decode(payload)
     assert e.value.code == "malformed"
 
@@ -108,7 +108,7 @@ def test_malformed_payloads_are_protocol_errors(payload, match):
     ids=["unknown", "nan", "string-number", "bad-name", "extra-field", "bad-selector", "zero-id", "bad-sweep"],
 )
 def test_invalid_messages_name_the_field_and_keep_the_id(msg, code, match):
-    with pytest.raises(ProtocolError, match=match) as e:
+    with pytest.raises(WireError, match=match) as e:
         parse(msg, TO_TARGET)
     assert e.value.code == code
     assert e.value.request_id == (msg["id"] or None)
@@ -128,10 +128,10 @@ def test_matrices_and_blocks_are_checked():
     assert np.array_equal(block.rows(), rows)
     bad = Telemetry.of(rows, 0).model_dump()
     bad["columns"]["z_m"] = np.full(50, np.nan).tobytes()
-    with pytest.raises(ProtocolError, match="non-finite"):
+    with pytest.raises(WireError, match="non-finite"):
         parse(bad, TO_BACKEND)
     del bad["columns"]["z_m"]
-    with pytest.raises(ProtocolError, match="missing"):
+    with pytest.raises(WireError, match="missing"):
         parse(bad, TO_BACKEND)
 
 
@@ -148,7 +148,7 @@ def test_the_upload_is_the_simulators_own_discretisation(design, upload):
     assert back.safety.crash_delta_f_hz == -1.0 and back.safety.fine_travel_m == 1.5e-6
     wrong = upload.model_dump()
     wrong["controllers"]["c1"]["Phi_on"]["shape"] = [4, 4]
-    with pytest.raises(ProtocolError, match="Phi_on"):
+    with pytest.raises(WireError, match="Phi_on"):
         parse(wrong, TO_TARGET)
 
 

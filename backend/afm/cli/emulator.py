@@ -40,7 +40,7 @@ def run_emulator_cmd(args) -> int:
 
     config = load_sim_config(args.sim)
     from afm.targets.emulator import run_emulator
-    from afm.targets.protocol import PROTOCOL_VERSION
+    from afm.targets.wire import PROTOCOL_VERSION
 
     logging.basicConfig(
         level=logging.WARNING if args.quiet else logging.INFO,

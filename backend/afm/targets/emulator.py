@@ -21,7 +21,7 @@ telemetry first (flagged ``dropped``, at most :data:`MAX_TELEMETRY_LAG_S`
 behind), then, when even acknowledgements pile up, the connection.
 
 The watchdog (its own thread): when nothing arrived from the backend for
-:data:`afm.targets.protocol.WATCHDOG_S` (it sends a ping every 0.1 s), or the
+:data:`afm.targets.wire.WATCHDOG_S` (it sends a ping every 0.1 s), or the
 connection breaks, the link is lost: the supervisor's retract sequence
 starts at once (a fault "link lost"), the connection is closed, and the
 fault is reported to the next backend that connects (events that happened
@@ -55,26 +55,23 @@ from afm.simulation.config import SimConfig
 from afm.simulation.discrete import DiscreteController
 from afm.simulation.engine import Simulator
 from afm.targets.base import TELEMETRY_COLUMNS, CommandRefused
-from afm.targets.protocol import (
+from afm.targets.sim import SimTarget
+from afm.targets.wire import (
     CAPABILITIES,
-    HANDSHAKE_TIMEOUT_S,
     HEARTBEAT_S,
-    MAX_BAD_MESSAGES,
     MAX_FRAME_BYTES,
     PROTOCOL_VERSION,
-    SEND_TIMEOUT_S,
     TO_TARGET,
     WATCHDOG_S,
     Ack,
     BackendHello,
     Bye,
+    Connection,
     Error,
     Event,
     EventBody,
     ForcePidUpload,
     ForceSetpoint,
-    FrameDecoder,
-    FrameSender,
     FrameTooLarge,
     Land,
     LoopStatsMsg,
@@ -90,15 +87,13 @@ from afm.targets.protocol import (
     TargetHello,
     Telemetry,
     Upload,
-    VersionMismatch,
     WireError,
     decode,
     encode,
     pack_array,
     parse,
-    recv_payloads,
+    read_hello,
 )
-from afm.targets.sim import SimTarget
 from afm_shared.schemas import SWEEP_RECORDED_COLUMNS, DesignDocument
 
 log = logging.getLogger("afm.emulator")
@@ -366,22 +361,19 @@ class _SweepForwarder:
         )
 
 
-class _Session(FrameSender):
+class _Session(Connection):
     """One backend connection: handshake, reader, commands and writer threads."""
 
-    def __init__(self, emulator: Emulator, sock: socket.socket, peer: str):
-        self.em, self.sock, self.peer = emulator, sock, peer
+    peer_closed = "the backend closed the connection without 'bye'"
+
+    def __init__(self, emulator: Emulator, sock: socket.socket, address: str):
+        super().__init__(sock, "the backend")
+        self.em, self.address = emulator, address
         self.outbox = _Outbox()
         self.commands: queue.Queue = queue.Queue(COMMAND_LIMIT)
-        self.decoder = FrameDecoder(MAX_FRAME_BYTES)
-        self.alive = True
         self.established = False
-        self.last_rx = time.monotonic()
-        self.send_started: float | None = None  # monotonic time of the send in progress (the watchdog checks it)
-        self.errors = 0
         self._close_lock = threading.Lock()
         self._cmd_lock = threading.RLock()
-        self._send_lock = threading.Lock()
         self._cursor: int | None = None
         self._dropped = 0
         self._closed = threading.Event()
@@ -390,99 +382,59 @@ class _Session(FrameSender):
         for fn, name in ((self._read_loop, "reader"), (self._write_loop, "writer"), (self._exec_loop, "commands")):
             threading.Thread(target=fn, name=f"afm-emulator-{name}", daemon=True).start()
 
-    # --- sending -------------------------------------------------------------------------------
-    def _send_now(self, msg: object) -> bool:
-        """Build, encode and send one message; False (and the connection closed) when the link failed."""
-        try:
-            if callable(msg):
-                msg = msg()
-            frame = encode(msg)
-        except (WireError, TypeError, ValueError) as exc:  # a bug on this side: log it, keep the link
-            log.error("cannot encode a message: %s", exc)
-            return True
-        return self._send_frame(frame, "the backend")
-
     def error(self, exc: WireError) -> None:
         """Tell the backend what was wrong with its frame (reliable queue once established)."""
         msg = Error(id=exc.request_id, code=exc.code, message=str(exc)[:2000])
         if self.established:
             self.outbox.put(msg)
         else:
-            self._send_now(msg)
+            self.send(msg)
 
     # --- reading -------------------------------------------------------------------------------
     def _read_loop(self) -> None:
         try:
             if self._handshake():
-                self._receive()
+                reason = self.receive(self._handle, on_frame_too_large=self._too_large)
+                if reason is not None:
+                    self.close(reason)
         except Exception as exc:  # a bug must end this connection, never the emulator or the loop
-            log.exception("connection from %s failed", self.peer)
+            log.exception("connection from %s failed", self.address)
             self.close(f"internal error of the target: {exc}")
         finally:
             self.close("the connection ended")
-            with self._send_lock:  # nobody is inside sendall any more: the descriptor can go
-                self.sock.close()
+            self.free_socket()
 
     def _handshake(self) -> bool:
         try:
-            payloads = recv_payloads(self.sock, self.decoder, HANDSHAKE_TIMEOUT_S)
-            obj = decode(payloads[0])
-            if obj.get("type") != "hello":
-                raise WireError(f"the first message must be 'hello', got {obj['type']!r}", "handshake")
-            if obj.get("protocol") != PROTOCOL_VERSION:
-                raise VersionMismatch(obj.get("protocol"))
+            obj, pipelined = read_hello(self.sock, self.decoder, self.peer)
             hello = parse(obj, {"hello": BackendHello})
         except WireError as exc:
-            self._send_now(Error(id=None, code=exc.code, message=str(exc)[:2000]))
-            log.warning("handshake with %s refused: %s", self.peer, exc)
+            self.send(Error(id=None, code=exc.code, message=str(exc)[:2000]))
+            log.warning("handshake with %s refused: %s", self.address, exc)
             return False
         except (TimeoutError, OSError) as exc:
-            log.warning("handshake with %s failed: %s", self.peer, exc)
+            log.warning("handshake with %s failed: %s", self.address, exc)
             return False
         self.sock.setblocking(True)
         self.last_rx = time.monotonic()
-        if not self._send_now(self.em.hello()):
+        if not self.send(self.em.hello()):
             return False
-        log.info("backend %s connected from %s", hello.client, self.peer)
+        log.info("backend %s connected from %s", hello.client, self.address)
         self.em.on_established(self)
-        for p in payloads[1:]:  # whatever the backend pipelined after its hello
+        for p in pipelined:  # whatever the backend pipelined after its hello
             self._handle(p)
         return True
 
-    def _receive(self) -> None:
-        while self.alive:
-            ready, _, _ = select.select([self.sock], [], [], 0.1)
-            if not ready:
-                continue
-            try:
-                data = self.sock.recv(65536)
-            except OSError as exc:
-                self.close(f"connection error: {exc}")
-                return
-            if not data:
-                self.close("the backend closed the connection without 'bye'")
-                return
-            self.last_rx = time.monotonic()
-            try:
-                payloads = self.decoder.feed(data)
-            except FrameTooLarge as exc:  # the rest of the stream cannot be framed any more
-                self._send_now(Error(code=exc.code, message=str(exc)))
-                self.close(f"protocol error: {exc}")
-                return
-            for p in payloads:
-                self._handle(p)
-                if not self.alive:
-                    return
+    def _too_large(self, exc: FrameTooLarge) -> None:
+        self.send(Error(code=exc.code, message=str(exc)))
 
     def _handle(self, payload: bytes) -> None:
         try:
             msg = parse(decode(payload), TO_TARGET)
         except WireError as exc:
-            self.errors += 1
-            log.warning("invalid message from %s: %s", self.peer, exc)
+            self.bad_messages += 1  # past MAX_BAD_MESSAGES the receive loop ends the connection
+            log.warning("invalid message from %s: %s", self.address, exc)
             self.error(exc)
-            if self.errors > MAX_BAD_MESSAGES:
-                self.close(f"more than {MAX_BAD_MESSAGES} invalid messages")
             return
         if isinstance(msg, Ping):
             self.outbox.put(Ack(id=msg.id, result=self.em.ping_result(msg)))
@@ -525,7 +477,7 @@ class _Session(FrameSender):
         next_tel = next_state = 0.0
         while self.alive:
             for item in self.outbox.take(TELEMETRY_PERIOD_S):
-                if not self._send_now(item):
+                if not self.send(item):
                     return
             if not self.established:
                 continue
@@ -537,7 +489,7 @@ class _Session(FrameSender):
             if now >= next_state:
                 next_state = now + STATE_PERIOD_S
                 st = self.em.state_message()
-                if st is not None and not self._send_now(st):
+                if st is not None and not self.send(st):
                     return
 
     def _send_telemetry(self) -> bool:
@@ -560,7 +512,7 @@ class _Session(FrameSender):
             if not rows.shape[0]:
                 return True
             first = self._cursor - rows.shape[0]
-            if not self._send_now(Telemetry.of(rows, first, self._dropped)):
+            if not self.send(Telemetry.of(rows, first, self._dropped)):
                 return False
             self._dropped = 0
             if rows.shape[0] < MAX_TELEMETRY_ROWS:
@@ -714,7 +666,7 @@ class Emulator:
     @property
     def session_peer(self) -> str:
         s = self.session
-        return s.peer if s is not None else "none"
+        return s.address if s is not None else "none"
 
     # --- what sessions ask -------------------------------------------------------------------
     def hello(self) -> TargetHello:
@@ -857,13 +809,11 @@ class Emulator:
             if s is None or not s.alive:
                 continue
             now = time.monotonic()
-            reason = None
-            if s.established and now - s.last_rx > self.watchdog_s and not _readable(s.sock):
-                # (bytes waiting in our own socket mean the backend did send: we were slow, not it)
-                reason = f"nothing received from the backend for {now - s.last_rx:.2f} s"
-            elif s.send_started is not None and now - s.send_started > SEND_TIMEOUT_S:
-                reason = f"the backend has not taken data for {SEND_TIMEOUT_S:g} s"
-            elif s.outbox.overflowed:
+            reason = s.silence(now, self.watchdog_s) if s.established else None
+            if reason is not None and _readable(s.sock):
+                reason = None  # bytes waiting in our own socket: the backend did send, we were slow
+            reason = reason or s.stalled_send(now)
+            if reason is None and s.outbox.overflowed:
                 reason = f"the backend left {OUTBOX_LIMIT} messages unread"
             if reason is not None:
                 # closing from here (not the loop, not the stuck thread): the retract is queued to the loop

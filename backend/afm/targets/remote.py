@@ -8,11 +8,11 @@ the rate the target announced), then receive: telemetry blocks into the
 ring, state snapshots, events to the subscribers, sweep blocks to their
 sinks, acknowledgements to the waiting commands. A second thread per
 connection sends: commands from a bounded queue and a ping every
-:data:`~afm.targets.protocol.HEARTBEAT_S` (the target's watchdog retracts the
+:data:`~afm.targets.wire.HEARTBEAT_S` (the target's watchdog retracts the
 tip when they stop).
 
 On link loss (the connection breaks, the target is silent for
-:data:`~afm.targets.protocol.LINK_TIMEOUT_S`, a send stalls): ``online``
+:data:`~afm.targets.wire.LINK_TIMEOUT_S`, a send stalls): ``online``
 turns False (the service then answers 503 for control and reports the
 target offline), waiting commands fail with :class:`TargetOffline`, running
 sweeps end "interrupted", a ``target_offline`` event is emitted, and the link
@@ -27,7 +27,6 @@ import json
 import logging
 import queue
 import re
-import select
 import socket
 import threading
 import time
@@ -44,11 +43,10 @@ from afm.protocols.supervisor import RETRACT_PHASES
 from afm.simulation.discrete import discretise_controller
 from afm.simulation.probe import ProbeParams, load_probe
 from afm.targets.base import CommandRefused, LoopStats, SweepSink, TargetOffline, TelemetryRing, safe_setpoint_range
-from afm.targets.protocol import (
+from afm.targets.wire import (
     HANDSHAKE_TIMEOUT_S,
     HEARTBEAT_S,
     LINK_TIMEOUT_S,
-    MAX_BAD_MESSAGES,
     MAX_FRAME_BYTES,
     PROTOCOL_VERSION,
     SEND_TIMEOUT_S,
@@ -56,14 +54,13 @@ from afm.targets.protocol import (
     Ack,
     BackendHello,
     Bye,
+    Connection,
     ControllerUpload,
     Error,
     Event,
     ForcePidUpload,
     ForceSetpoint,
     FrameDecoder,
-    FrameSender,
-    FrameTooLarge,
     Land,
     Ping,
     Refused,
@@ -78,12 +75,11 @@ from afm.targets.protocol import (
     TargetHello,
     Telemetry,
     Upload,
-    VersionMismatch,
     WireError,
     decode,
     encode,
     parse,
-    recv_payloads,
+    read_hello,
 )
 from afm_shared.schemas import DesignDocument, LoopState, SafetyLimits, SweepRequest, SwitchInfo
 
@@ -193,21 +189,21 @@ class _Window:
         return {"last": v[-1], "mean": sum(v) / len(v), "max": max(v)}
 
 
-class _Link(FrameSender):
+class _Link(Connection):
     """One established connection to the target: the send queue, the writer thread, the waiting commands."""
 
+    peer_closed = "the target closed the connection"
+
     def __init__(self, sock: socket.socket, hello: TargetHello, decoder: FrameDecoder, early: list[bytes]):
-        self.sock, self.hello, self.decoder, self.early = sock, hello, decoder, early
-        self.alive = True
+        super().__init__(sock, "the target", decoder)
+        self.hello, self.early = hello, early
         self.reason: str | None = None
-        self.started = self.last_rx = time.monotonic()
-        self.send_started: float | None = None
+        self.started = self.last_rx
         self.upload_answered = False
         self.got_state = False
         self.sync_note: str | None = None
         self.went_online = False
         self.expected_sample: int | None = None
-        self.bad_messages = 0
         self.sweeps: dict[str, SweepSink] = {}
         self.rtt = _Window()
         self._queue: queue.Queue = queue.Queue(SEND_QUEUE_LIMIT)
@@ -215,7 +211,6 @@ class _Link(FrameSender):
         self._pings: dict[int, float] = {}
         self._ids = itertools.count(1)
         self._lock = threading.Lock()
-        self._send_lock = threading.Lock()
         self._writer: threading.Thread | None = None
 
     # --- requests ----------------------------------------------------------------------------
@@ -270,7 +265,7 @@ class _Link(FrameSender):
                 item = None
             if item is _STOP:
                 return
-            if item is not None and (not self._send(item) or isinstance(item, Bye)):
+            if item is not None and (not self.send(item) or isinstance(item, Bye)):
                 return
             now = time.monotonic()
             if now >= next_ping:  # checked after every item too: a burst of commands never starves the heartbeat
@@ -280,16 +275,8 @@ class _Link(FrameSender):
                     self._pings[rid] = now
                     if len(self._pings) > STATS_WINDOW:  # unanswered pings: keep the table small
                         self._pings.pop(next(iter(self._pings)))
-                if not self._send(Ping(id=rid, t=time.time())):
+                if not self.send(Ping(id=rid, t=time.time())):
                     return
-
-    def _send(self, msg: BaseModel) -> bool:
-        try:
-            frame = encode(msg)
-        except WireError as exc:
-            log.error("cannot send %s: %s", type(msg).__name__, exc)
-            return True
-        return self._send_frame(frame, "the target")
 
     # --- end ---------------------------------------------------------------------------------
     def say_bye(self, timeout: float = 1.0) -> None:
@@ -318,8 +305,7 @@ class _Link(FrameSender):
         """After :meth:`close`: wait for the writer, then free the socket."""
         if self._writer is not None:
             self._writer.join(SEND_TIMEOUT_S)
-        with self._send_lock:
-            self.sock.close()
+        self.free_socket()
 
 
 class RemoteTarget:
@@ -588,20 +574,13 @@ class RemoteTarget:
             sock.settimeout(HANDSHAKE_TIMEOUT_S)
             sock.sendall(encode(BackendHello(protocol=PROTOCOL_VERSION, client=f"afm-backend {afm.__version__}")))
             decoder = FrameDecoder(MAX_FRAME_BYTES)
-            payloads = recv_payloads(sock, decoder, HANDSHAKE_TIMEOUT_S)
-            obj = decode(payloads[0])
-            if obj["type"] == "error":
-                raise WireError(f"the target refused the connection: {obj.get('message')}", str(obj.get("code")))
-            if obj["type"] != "hello":
-                raise WireError(f"the target answered {obj['type']!r} instead of 'hello'", "handshake")
-            if obj.get("protocol") != PROTOCOL_VERSION:
-                raise VersionMismatch(obj.get("protocol"))
+            obj, pipelined = read_hello(sock, decoder, "the target")
             hello = parse(obj, {"hello": TargetHello})
             sock.settimeout(None)
         except BaseException:
             sock.close()
             raise
-        return _Link(sock, hello, decoder, payloads[1:])
+        return _Link(sock, hello, decoder, pipelined)
 
     def _serve(self, link: _Link) -> str:
         """Run one connection until it ends; returns why it ended."""
@@ -617,33 +596,17 @@ class RemoteTarget:
         fut.add_done_callback(lambda f: self._synced(link, f))
         for p in link.early:
             self._dispatch(link, p)
-        while link.alive and not self._stop.is_set():
-            ready, _, _ = select.select([link.sock], [], [], 0.1)
-            now = time.monotonic()
-            if not ready:
-                if now - link.last_rx > self.link_timeout_s:
-                    return f"nothing received from the target for {now - link.last_rx:.1f} s"
-                if link.send_started is not None and now - link.send_started > SEND_TIMEOUT_S:
-                    return f"the target has not taken data for {SEND_TIMEOUT_S:g} s"
-                if not link.upload_answered and now - link.started > UPLOAD_TIMEOUT_S:
-                    return f"the target did not answer the upload within {UPLOAD_TIMEOUT_S:g} s"
-                continue
-            try:
-                data = link.sock.recv(1 << 16)
-            except OSError as exc:
-                return f"connection error: {exc}"
-            if not data:
-                return "the target closed the connection"
-            link.last_rx = now
-            try:
-                payloads = link.decoder.feed(data)
-            except FrameTooLarge as exc:
-                return f"protocol error: {exc}"
-            for p in payloads:
-                self._dispatch(link, p)
-            if link.bad_messages > MAX_BAD_MESSAGES:
-                return f"more than {MAX_BAD_MESSAGES} invalid messages from the target"
-        return link.reason or "the backend stopped"
+        reason = link.receive(
+            lambda p: self._dispatch(link, p), on_idle=lambda now: self._idle_exit(link, now), stop=self._stop
+        )
+        return reason or link.reason or "the backend stopped"
+
+    def _idle_exit(self, link: _Link, now: float) -> str | None:
+        """Why a quiet link is dropped: a silent target, a send that stalls, an upload never answered."""
+        reason = link.silence(now, self.link_timeout_s) or link.stalled_send(now)
+        if reason is None and not link.upload_answered and now - link.started > UPLOAD_TIMEOUT_S:
+            reason = f"the target did not answer the upload within {UPLOAD_TIMEOUT_S:g} s"
+        return reason
 
     def _dispatch(self, link: _Link, payload: bytes) -> None:
         try:

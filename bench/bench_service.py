@@ -24,6 +24,8 @@ import numpy as np
 import websockets
 from common import write
 
+from afm_shared.schemas import split_binary_frame
+
 
 def _rss_mb(pid: int) -> float:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
@@ -84,29 +86,38 @@ class Backend:
         self.proc.wait(20)
 
 
-async def _connect(url: str, rate_hz: float):
+async def _connect(url: str, rate_hz: float, encoding: str = "json"):
     """A telemetry connection; while the previous run's clients are still counted (the cap: 503), try again."""
     deadline = time.monotonic() + 30
+    stream = url.replace("http", "ws") + f"/ws/telemetry?rate_hz={rate_hz}&encoding={encoding}"
     while True:
         try:
-            return await websockets.connect(
-                url.replace("http", "ws") + f"/ws/telemetry?rate_hz={rate_hz}", compression=None, max_size=2**24
-            )
+            return await websockets.connect(stream, compression=None, max_size=2**24)
         except websockets.InvalidStatus as exc:
             if exc.response.status_code != 503 or time.monotonic() > deadline:
                 raise
             await asyncio.sleep(0.5)
 
 
-async def _client(url: str, seconds: float, rate_hz: float) -> tuple[int, list[float], bool]:
+def _samples(data: str | bytes) -> dict | None:
+    """A samples frame's ``t_s`` (first and last), ``sample_wall_time`` and ``overflow``, either encoding."""
+    if isinstance(data, bytes):
+        header, body = split_binary_frame(data)
+        t = np.frombuffer(body, "<f8", count=header.n)  # t_s is the first column
+        return {"t_s": t[[0, -1]].tolist() if header.n else [], **header.model_dump()}
+    m = json.loads(data)
+    return m if m["type"] == "samples" else None
+
+
+async def _client(url: str, seconds: float, rate_hz: float, encoding: str = "json") -> tuple[int, list[float], bool]:
     n, lat, overflow = 0, [], False
-    async with await _connect(url, rate_hz) as ws:
+    async with await _connect(url, rate_hz, encoding) as ws:
         await ws.recv()
         end = time.monotonic() + seconds
         while time.monotonic() < end:
-            m = json.loads(await ws.recv())
-            if m["type"] == "samples":
-                n += len(m["t_s"])
+            m = _samples(await ws.recv())
+            if m is not None and m["t_s"]:
+                n += m["n"] if "n" in m else len(m["t_s"])
                 newest = time.time() - m["sample_wall_time"]
                 # the loop is paced to real time: the oldest sample of the frame is older by the frame's span
                 lat.append(newest + m["t_s"][-1] - m["t_s"][0])
@@ -114,8 +125,8 @@ async def _client(url: str, seconds: float, rate_hz: float) -> tuple[int, list[f
     return n, lat, overflow
 
 
-async def _clients(url: str, k: int, seconds: float, rate_hz: float) -> list:
-    return await asyncio.gather(*[_client(url, seconds, rate_hz) for _ in range(k)])
+async def _clients(url: str, k: int, seconds: float, rate_hz: float, encoding: str = "json") -> list:
+    return await asyncio.gather(*[_client(url, seconds, rate_hz, encoding) for _ in range(k)])
 
 
 def telemetry(url: str, k: int, seconds: float = 10.0, rate_hz: float = 1000.0, repeat: int = 3) -> dict:
@@ -136,7 +147,7 @@ def telemetry(url: str, k: int, seconds: float = 10.0, rate_hz: float = 1000.0, 
     return out
 
 
-def scaling(clients: tuple[int, ...], seconds: float) -> list[dict]:
+def scaling(clients: tuple[int, ...], seconds: float, encoding: str = "json") -> list[dict]:
     """Telemetry to k clients at 1 kHz with the cap out of the way: age of the oldest sample, loop misses."""
     rows = []
     with tempfile.TemporaryDirectory() as d:
@@ -145,10 +156,11 @@ def scaling(clients: tuple[int, ...], seconds: float) -> list[dict]:
             time.sleep(2.0)
             for k in clients:
                 before = b.health()["deadline_misses"]
-                res = asyncio.run(_clients(b.url, k, seconds, 1000.0))
+                res = asyncio.run(_clients(b.url, k, seconds, 1000.0, encoding))
                 lat = np.concatenate([np.array(x) for _, x, _ in res])
                 rows.append({
-                    "clients": k, "seconds": seconds, "rate_hz_min": min(n / seconds for n, _, _ in res),
+                    "clients": k, "encoding": encoding, "seconds": seconds,
+                    "rate_hz_min": min(n / seconds for n, _, _ in res),
                     "age_p50_ms": float(np.percentile(lat, 50) * 1e3),
                     "age_p95_ms": float(np.percentile(lat, 95) * 1e3),
                     "age_p99_ms": float(np.percentile(lat, 99) * 1e3),
@@ -190,7 +202,7 @@ def main(quick: bool = False) -> dict:
             synth = misses_during_synthesis(b, 20.0 if quick else 60.0)
         finally:
             b.stop()
-    grow = scaling((1, 10, 16, 32, 50), 4.0 if quick else 8.0)
+    grow = [row for enc in ("json", "binary") for row in scaling((1, 10, 16, 32, 50), 4.0 if quick else 8.0, enc)]
     res = {"backend_idle_rss_mb": idle_rss, "telemetry": tele, "synthesis": synth, "telemetry_scaling": grow}
     write("service", res)
     return res
@@ -200,6 +212,6 @@ if __name__ == "__main__":
     if sys.argv[1:2] == ["--serve"]:
         _serve(Path(sys.argv[2]), int(sys.argv[3]))
     elif sys.argv[1:2] == ["--scaling"]:
-        print(json.dumps(scaling((1, 10, 16, 32, 50), 8.0), indent=1))
+        print(json.dumps([r for enc in ("json", "binary") for r in scaling((1, 10, 16, 32, 50), 8.0, enc)], indent=1))
     else:
         print(json.dumps(main(quick="--quick" in sys.argv), indent=1))

@@ -76,7 +76,8 @@ def main() -> None:
         )
     for g in v["telemetry_scaling"]:
         say(
-            f"- telemetry scaling (cap raised), {g['clients']} client(s) at 1 kHz for {g['seconds']:.0f} s: slowest "
+            f"- telemetry scaling (cap raised), {g['clients']} {g.get('encoding', 'json')} client(s) at 1 kHz for "
+            f"{g['seconds']:.0f} s: slowest "
             f"{g['rate_hz_min']:.0f} Hz, age of the oldest sample p50 {g['age_p50_ms']:.1f} ms, p95 "
             f"{g['age_p95_ms']:.1f} ms, p99 {g['age_p99_ms']:.1f} ms; loop deadline misses {g['deadline_misses']}"
         )

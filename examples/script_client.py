@@ -15,11 +15,14 @@ import argparse
 import asyncio
 import json
 import os
+import struct
 import time
 from pathlib import Path
 
 import httpx
 import websockets
+
+from afm_shared.schemas import split_binary_frame
 
 
 def token_of(path: Path | None) -> str:
@@ -29,23 +32,41 @@ def token_of(path: Path | None) -> str:
     return p.read_text().strip()
 
 
+def newest(data: bytes) -> dict[str, float] | None:
+    """The newest sample of a binary telemetry frame, by column name (None for an empty frame).
+
+    A binary frame is a JSON header (which columns, how many samples) and then
+    each column as little-endian float64: read the value you need, parse nothing else.
+    """
+    header, body = split_binary_frame(data)
+    n = header.n
+    if n == 0:
+        return None
+    return {c: struct.unpack_from("<d", body, 8 * (i * n + n - 1))[0] for i, c in enumerate(header.columns)}
+
+
 async def watch(url: str, stop: asyncio.Event) -> None:
-    """Print a line per second of telemetry (100 samples/s asked) and every event."""
-    async with websockets.connect(url.replace("http", "ws", 1) + "/ws/telemetry?rate_hz=100", compression=None) as ws:
+    """Print a line per second of telemetry (100 samples/s asked, binary frames) and every event."""
+    stream = url.replace("http", "ws", 1) + "/ws/telemetry?rate_hz=100&encoding=binary"
+    async with websockets.connect(stream, compression=None) as ws:
         last = 0.0
         while not stop.is_set():
             try:
-                msg = json.loads(await asyncio.wait_for(ws.recv(), 0.5))
+                data = await asyncio.wait_for(ws.recv(), 0.5)
             except TimeoutError:
                 continue
+            if isinstance(data, bytes):  # samples
+                s = newest(data)
+                if s is not None and time.monotonic() - last > 1.0:
+                    last = time.monotonic()
+                    print(
+                        f"  t={s['t_s']:8.3f} s  z={s['z_m'] * 1e9:7.1f} nm  "
+                        f"df={s['delta_f_hz']:+.3f} Hz  U={s['u_v']:6.2f} V"
+                    )
+                continue
+            msg = json.loads(data)  # hello, state, event, error: JSON text
             if msg["type"] == "event":
                 print(f"  event {msg['kind']}: {msg['message']}")
-            elif msg["type"] == "samples" and msg["t_s"] and time.monotonic() - last > 1.0:
-                last = time.monotonic()
-                print(
-                    f"  t={msg['t_s'][-1]:8.3f} s  z={msg['z_m'][-1] * 1e9:7.1f} nm  "
-                    f"df={msg['delta_f_hz'][-1]:+.3f} Hz  U={msg['u_v'][-1]:6.2f} V"
-                )
 
 
 def wait_mode(api: httpx.Client, modes: set[str], timeout_s: float) -> dict:

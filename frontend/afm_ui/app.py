@@ -42,7 +42,7 @@ from .panels.login import LoginPanel, add_login_panel
 from .panels.probe_scene import SceneToggle, add_scene_toggle, configure_scene
 from .panels.status import StatusPanel, add_status_panel
 from .panels.sweeps import SweepsPanel, add_force_curve, add_sweeps_panel
-from .state import LiveView, LoopModel, notification_for
+from .state import LiveView, LoopModel, SampleRows, notification_for
 from .tab import Tab, tab_name
 
 log = logging.getLogger(__name__)
@@ -189,9 +189,9 @@ class OperatorUI:
             # a closed tab must not keep the instrument locked for the lease's remaining time
             self.commands.now("Release control", lambda: self.backend.release_control(panels.tab.session), log.warning)
 
-    def on_message(self, msg: TelemetryHello | TelemetryFrame | StateMsg | EventMsg) -> None:
+    def on_message(self, msg: TelemetryHello | TelemetryFrame | SampleRows | StateMsg | EventMsg) -> None:
         """Telemetry sink: feed the model; events become notifications in every tab."""
-        if isinstance(msg, TelemetryFrame):
+        if isinstance(msg, SampleRows | TelemetryFrame):
             self.model.on_frame(msg)
         elif isinstance(msg, StateMsg):
             self.model.on_state(msg)

@@ -42,6 +42,7 @@ from afm_shared.schemas import (
 )
 
 from .display import describe_failure
+from .state import SampleRows
 
 log = logging.getLogger(__name__)
 
@@ -263,8 +264,18 @@ TelemetryMessage = Annotated[TelemetryHello | TelemetryFrame | StateMsg | EventM
 _MESSAGE = TypeAdapter(TelemetryMessage)
 
 
-def parse_message(text: str | bytes) -> TelemetryHello | TelemetryFrame | StateMsg | EventMsg | None:
-    """One telemetry message, or None for a message type this UI does not know (logged)."""
+def parse_message(text: str | bytes) -> TelemetryHello | TelemetryFrame | SampleRows | StateMsg | EventMsg | None:
+    """One telemetry message, or None for a message type this UI does not know (logged).
+
+    Text is JSON (hello, state, event, error, a JSON samples frame); bytes are a
+    binary samples frame (``?encoding=binary``), decoded to rows without parsing a number.
+    """
+    if isinstance(text, bytes | bytearray | memoryview):
+        try:
+            return SampleRows.of_binary(text)
+        except ValueError as exc:
+            log.warning("telemetry: unreadable binary frame: %s", exc)
+            return None
     try:
         return _MESSAGE.validate_json(text)
     except ValidationError as exc:
@@ -282,7 +293,7 @@ def parse_message(text: str | bytes) -> TelemetryHello | TelemetryFrame | StateM
 class TelemetrySink(Protocol):
     """Where the telemetry task delivers (the :class:`~afm_ui.state.LoopModel` and the app)."""
 
-    def on_message(self, msg: TelemetryHello | TelemetryFrame | StateMsg | EventMsg) -> None: ...
+    def on_message(self, msg: TelemetryHello | TelemetryFrame | SampleRows | StateMsg | EventMsg) -> None: ...
 
     def on_disconnected(self, reason: str, attempts: int, retry_in_s: float) -> None: ...
 
@@ -308,12 +319,15 @@ async def stream_telemetry(
 ) -> None:
     """Follow ``/ws/telemetry`` forever, reconnecting with backoff; cancel the task to stop.
 
+    Samples come as binary frames (little-endian float64 columns, read
+    without parsing a number: the UI's share of the CPU stays small at 1 kHz).
+
     The backend sends a state message ten times a second, so a link silent
     for ``stale_s`` is treated as lost even when TCP has not noticed (a
     frozen backend, a cut cable): the operator must see it at once.
     """
     backoff = backoff or Backoff()
-    full_url = f"{url}?rate_hz={rate_hz:g}"
+    full_url = f"{url}?rate_hz={rate_hz:g}&encoding=binary"
     while True:
         reason = "the backend closed the telemetry stream"
         try:

@@ -30,6 +30,7 @@ from afm_shared.schemas import (
     SwitchInfo,
     TelemetryFrame,
     TelemetryHello,
+    split_binary_frame,
 )
 from afm_shared.schemas.loop import FLAG_RECORDING, TELEMETRY_COLUMNS
 
@@ -45,6 +46,38 @@ CONTACT_HZ = -0.4
 #: telemetry columns as stored in the ring (one float64 row per sample): the stream's own
 COLUMNS = TELEMETRY_COLUMNS
 T, Z, ZREF, DF, U, CTRL, PHASE, FLAGS = range(len(COLUMNS))
+
+
+@dataclass(frozen=True)
+class SampleRows:
+    """One telemetry frame's samples as rows (one per sample, :data:`COLUMNS` order), and what was lost before it."""
+
+    rows: np.ndarray
+    dropped: int = 0
+
+    @classmethod
+    def of_frame(cls, frame: TelemetryFrame) -> SampleRows:
+        """From a JSON frame (lists of numbers per column)."""
+        cols = [frame.t_s, frame.z_m, frame.z_ref_m, frame.delta_f_hz, frame.u_v, frame.controller, frame.phase]
+        rows = np.column_stack([*cols, frame.flags]).astype(float).reshape(-1, len(COLUMNS))
+        return cls(rows, frame.dropped)
+
+    @classmethod
+    def of_binary(cls, data: bytes) -> SampleRows:
+        """From a binary frame (:class:`afm_shared.schemas.TelemetryBinaryHeader`): no number is parsed.
+
+        Raises
+        ------
+        ValueError
+            A malformed frame, or one without a column this UI shows.
+        """
+        header, body = split_binary_frame(data)
+        missing = [c for c in COLUMNS if c not in header.columns]
+        if missing:
+            raise ValueError(f"the binary frame has no column {', '.join(missing)}")
+        cols = np.frombuffer(body, dtype="<f8").reshape(len(header.columns), header.n)
+        order = [header.columns.index(c) for c in COLUMNS]
+        return cls(np.ascontiguousarray(cols[order].T, dtype=float), header.dropped)
 
 
 def force_region(
@@ -417,19 +450,9 @@ class LoopModel:
         if st.sweep_id is not None and st.sweep_id != self.trace.sweep_id and st.mode == "sweeping":
             self.trace.start(f"sweep {st.sweep_id}", st.sweep_id)  # the sweep_started event was missed
 
-    def on_frame(self, frame: TelemetryFrame) -> None:
-        rows = np.column_stack(
-            [
-                frame.t_s,
-                frame.z_m,
-                frame.z_ref_m,
-                frame.delta_f_hz,
-                frame.u_v,
-                frame.controller,
-                frame.phase,
-                frame.flags,
-            ]
-        ).astype(float)
+    def on_frame(self, frame: TelemetryFrame | SampleRows) -> None:
+        block = frame if isinstance(frame, SampleRows) else SampleRows.of_frame(frame)
+        rows = block.rows
         if rows.shape[0] == 0:
             return
         last = self.samples.last()
@@ -438,7 +461,7 @@ class LoopModel:
         self.samples.extend(rows)
         self.trace.add(rows)
         self.frames += 1
-        self.dropped += frame.dropped
+        self.dropped += block.dropped
         self.last_frame_at = time.monotonic()
 
     def on_event(self, ev: EventMsg) -> None:

@@ -20,5 +20,6 @@ def test_the_example_script_lands_sweeps_downloads_and_retracts(tmp_path):
         )  # fmt: skip
         assert r.returncode == 0, r.stdout + r.stderr
         assert "event contact_detected" in r.stdout and "retracted" in r.stdout
+        assert " nm  df=" in r.stdout  # the telemetry lines, read from binary frames
         csv = next(tmp_path.glob("sw-*.csv")).read_text()
         assert "# design_id: paper-default" in csv and ",approach," in csv and ",retract," in csv

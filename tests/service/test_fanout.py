@@ -6,9 +6,11 @@ import asyncio
 import json
 
 import numpy as np
+import pytest
 
 from afm.service.fanout import FRAME_PERIOD_S, MAX_QUEUED_FRAMES, Subscription, TelemetryFanout, _Frame
 from afm.targets.base import TelemetryRing
+from afm_shared.schemas import BINARY_PREFIX, split_binary_frame
 from afm_shared.schemas.loop import TELEMETRY_COLUMNS, TelemetryFrame
 from tests.aio import run_in_own_loop
 
@@ -64,10 +66,69 @@ def test_a_client_that_falls_behind_loses_its_oldest_frames_and_is_told_how_many
     async def run():
         sub = Subscription(1)
         for i in range(MAX_QUEUED_FRAMES + 3):
-            sub.push(_Frame(json.dumps({"first_sample": 100 * i, "t_s": [0.0] * 100})[1:], 100))
+            sub.push(_Frame(100, json.dumps({"first_sample": 100 * i, "t_s": [0.0] * 100})[1:], None, None))
         return [json.loads(t) for t in await sub.take(0.0)]
 
     frames = run_in_own_loop(run())
     assert len(frames) == MAX_QUEUED_FRAMES
     assert frames[0]["first_sample"] == 300 and frames[0]["overflow"] and frames[0]["dropped"] == 300
     assert not frames[1]["overflow"] and frames[1]["dropped"] == 0
+
+
+def test_json_and_binary_clients_of_one_rate_get_the_same_samples():
+    async def run():
+        ring = TelemetryRing(1 << 14)
+        fan = TelemetryFanout(ring, 50_000.0)
+        text, binary = fan.subscribe(4, "json"), fan.subscribe(4, "binary")
+        await asyncio.sleep(0)
+        rows = _rows(0, 3001)
+        rows[:, 1] = np.linspace(0.0, 1e-6, 3001) + 1e-12 / 3  # z_m: digits that a careless encoding would round
+        rows[:, 5], rows[:, 7] = 2, 1 + 4  # controller c2; saturated + contact
+        ring.append(rows)
+        got_text, got_binary = [], []
+        for _ in range(2000):  # as long as the producer needs, whatever the load
+            got_text += await text.take(FRAME_PERIOD_S)
+            got_binary += await binary.take(0.0)
+            if sum(len(json.loads(t)["t_s"]) for t in got_text) >= 751:
+                break
+        for s in (text, binary):
+            fan.unsubscribe(s)
+        return rows, got_text, got_binary
+
+    rows, got_text, got_binary = run_in_own_loop(run())
+    assert all(isinstance(t, str) for t in got_text) and all(isinstance(b, bytes) for b in got_binary)
+    from_text = {}
+    for t in got_text:
+        f = TelemetryFrame.model_validate_json(t)
+        for k in range(len(f.t_s)):
+            from_text[f.first_sample + 4 * k] = [getattr(f, c)[k] for c in TELEMETRY_COLUMNS]
+    from_binary = {}
+    for b in got_binary:
+        header, body = split_binary_frame(b)
+        assert header.columns == list(TELEMETRY_COLUMNS) and header.dt_s == 4 / 50_000.0
+        cols = np.frombuffer(body, dtype="<f8").reshape(len(header.columns), header.n)
+        for k in range(header.n):
+            from_binary[header.first_sample + 4 * k] = cols[:, k].tolist()
+    assert sorted(from_text) == sorted(from_binary) == list(range(0, 3001, 4))
+    assert from_text == from_binary  # every column, bit for bit (JSON floats round-trip exactly)
+    assert [from_binary[i] for i in (0, 3000)] == [rows[0].tolist(), rows[3000].tolist()]
+    assert [split_binary_frame(b)[0].seq for b in got_binary] == list(range(1, len(got_binary) + 1))
+
+
+def test_binary_frames_that_break_the_layout_are_refused_naming_the_problem():
+    frame = _Frame(2, None, json.dumps({"first_sample": 0, "dt_s": 1e-3, "sample_wall_time": 0.0, "n": 2,
+                                        "columns": ["t_s", "z_m"]})[1:], np.arange(4.0).tobytes())  # fmt: skip
+    head = '{"type":"samples","seq":1,"overflow":false,"dropped":0,"send_time":0.0,'
+    good = frame.for_client(head, "binary")
+    header, body = split_binary_frame(good)
+    assert header.n == 2 and np.frombuffer(body, "<f8").tolist() == [0.0, 1.0, 2.0, 3.0]
+    for data, problem in (
+        (good[:3], "has no header length"),
+        (good[:20], "the header announces"),
+        (good[:-8], "2 columns of 2 float64 need 32 bytes after the header, got 24"),
+        (good + b"\0" * 8, "got 40"),
+        (BINARY_PREFIX.pack(5) + b"nope!", "not a binary telemetry header"),
+        (BINARY_PREFIX.pack(2) + b"{}", "not a binary telemetry header"),
+    ):
+        with pytest.raises(ValueError, match=problem):
+            split_binary_frame(data)

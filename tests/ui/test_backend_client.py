@@ -19,6 +19,7 @@ from afm_ui.backend_client import (
     parse_message,
     stream_telemetry,
 )
+from afm_ui.state import SampleRows
 from tests.aio import run_in_own_loop
 
 from .test_state import frame, loop_state
@@ -278,6 +279,30 @@ def test_parse_message_knows_every_telemetry_type():
     assert isinstance(parse_message(ev), EventMsg)
     assert parse_message(json.dumps({"type": "error", "message": "too big"})) is None
     assert parse_message("{not json") is None
+
+
+def test_binary_frames_decode_to_the_rows_the_service_encoded(caplog):
+    import numpy as np
+
+    from afm.service.fanout import _encode
+    from afm_shared.schemas.loop import TELEMETRY_COLUMNS
+
+    rng = np.random.default_rng(3)
+    rows = rng.normal(size=(37, len(TELEMETRY_COLUMNS)))
+    rows[:, 5:] = rng.integers(0, 8, size=(37, 3))  # controller, phase, flags: codes
+    head = '{"type":"samples","seq":4,"overflow":true,"dropped":12,"send_time":1.0,'
+    both = _encode(rows, 500, 2e-5, 1.0, {"json", "binary"})
+    decoded = parse_message(both.for_client(head, "binary"))
+    assert isinstance(decoded, SampleRows) and decoded.dropped == 12
+    assert np.array_equal(decoded.rows, rows)  # bit for bit
+    from_json = SampleRows.of_frame(TelemetryFrame.model_validate_json(both.for_client(head, "json")))
+    assert np.array_equal(from_json.rows, rows) and from_json.dropped == 12
+    # a frame whose layout is broken, or that lacks a column the UI draws, is logged and skipped
+    assert parse_message(both.for_client(head, "binary")[:-8]) is None
+    short = _encode(rows[:, :7], 500, 2e-5, 1.0, {"binary"})
+    short.binary_tail = short.binary_tail.replace(', "flags"', "")
+    assert parse_message(short.for_client(head, "binary")) is None
+    assert "unreadable binary frame" in caplog.text and "no column flags" in caplog.text
 
 
 def test_backoff_grows_to_a_cap_and_resets():

@@ -7,6 +7,10 @@ commands. Here one producer per decimation (the rate a client chose) reads
 the ring every frame period and encodes the columns once; each client gets
 the same encoded body behind its own small header (``seq``, ``overflow``,
 ``dropped``, ``send_time``: per client, as :class:`TelemetryFrame` says).
+A client that asked for binary frames gets the columns as the one
+little-endian float64 block of the rate behind its own JSON header
+(:class:`afm_shared.schemas.TelemetryBinaryHeader`); each encoding is made
+only when a client of the rate uses it.
 
 A client that does not keep up (its socket slow to take frames) keeps at
 most ``MAX_QUEUED_FRAMES`` frames; beyond, its oldest frame is dropped and
@@ -23,6 +27,14 @@ import json
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from afm_shared.schemas import BINARY_DTYPE, BINARY_PREFIX
+from afm_shared.schemas.loop import TELEMETRY_COLUMNS
+
+Encoding = Literal["json", "binary"]
 
 #: how often a producer reads the ring (s): 40 frames per second
 FRAME_PERIOD_S = 0.025
@@ -34,8 +46,16 @@ MAX_QUEUED_FRAMES = 80
 
 @dataclass
 class _Frame:
-    body: str  # the encoded columns and what every client of the rate shares, a JSON object's tail
     rows: int
+    json_tail: str | None  # the encoded columns and what every client of the rate shares, a JSON object's tail
+    binary_tail: str | None  # the binary header's shared fields, a JSON object's tail
+    columns: bytes | None  # the binary frame's columns, one float64 block each
+
+    def for_client(self, head: str, encoding: Encoding) -> str | bytes:
+        if encoding == "json":
+            return head + self.json_tail
+        header = (head + self.binary_tail).encode()
+        return BINARY_PREFIX.pack(len(header)) + header + self.columns
 
 
 @dataclass(eq=False)
@@ -43,6 +63,7 @@ class Subscription:
     """One client's place in a rate group: its waiting frames and what it lost since its last frame."""
 
     decimation: int
+    encoding: Encoding = "json"
     frames: deque = field(default_factory=deque)
     dropped: int = 0
     seq: int = 0
@@ -54,8 +75,8 @@ class Subscription:
         self.frames.append(frame)
         self.ready.set()
 
-    async def take(self, timeout_s: float) -> list[str]:
-        """The frames waiting (at most ``timeout_s`` for one), each as the JSON text this client is sent."""
+    async def take(self, timeout_s: float) -> list[str | bytes]:
+        """The frames waiting (at most ``timeout_s`` for one), each as this client is sent it (text or bytes)."""
         if not self.frames:
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self.ready.wait(), timeout_s)
@@ -69,7 +90,7 @@ class Subscription:
                 f'"dropped":{self.dropped},"send_time":{time.time()!r},'
             )
             self.dropped = 0
-            out.append(head + f.body)
+            out.append(f.for_client(head, self.encoding))
         return out
 
 
@@ -82,8 +103,8 @@ class TelemetryFanout:
         self._groups: dict[int, set[Subscription]] = {}
         self._tasks: set[asyncio.Task] = set()  # strong references: the event loop keeps only weak ones
 
-    def subscribe(self, decimation: int) -> Subscription:
-        sub = Subscription(decimation)
+    def subscribe(self, decimation: int, encoding: Encoding = "json") -> Subscription:
+        sub = Subscription(decimation, encoding)
         self._join(sub)
         return sub
 
@@ -127,17 +148,29 @@ class TelemetryFanout:
                 offset = (-first) % dec
                 keep = rows[offset::dec]
                 if keep.shape[0]:
-                    columns = {
-                        "first_sample": first + offset, "dt_s": dt_s, "sample_wall_time": head_wall,
-                        "t_s": keep[:, 0].tolist(), "z_m": keep[:, 1].tolist(), "z_ref_m": keep[:, 2].tolist(),
-                        "delta_f_hz": keep[:, 3].tolist(), "u_v": keep[:, 4].tolist(),
-                        "controller": keep[:, 5].astype(int).tolist(), "phase": keep[:, 6].astype(int).tolist(),
-                        "flags": keep[:, 7].astype(int).tolist(),
-                    }  # fmt: skip
-                    frame = _Frame(json.dumps(columns, allow_nan=False)[1:], keep.shape[0])
+                    frame = _encode(keep, first + offset, dt_s, head_wall, {s.encoding for s in group})
                     for sub in group:
                         sub.push(frame)
             await asyncio.sleep(FRAME_PERIOD_S)
+
+
+def _encode(keep: np.ndarray, first: int, dt_s: float, head_wall: float, encodings: set[str]) -> _Frame:
+    """One frame of the rows kept, in the encodings its clients use."""
+    shared = {"first_sample": first, "dt_s": dt_s, "sample_wall_time": head_wall}
+    json_tail = binary_tail = columns = None
+    if "json" in encodings:
+        body = {
+            **shared,
+            "t_s": keep[:, 0].tolist(), "z_m": keep[:, 1].tolist(), "z_ref_m": keep[:, 2].tolist(),
+            "delta_f_hz": keep[:, 3].tolist(), "u_v": keep[:, 4].tolist(),
+            "controller": keep[:, 5].astype(int).tolist(), "phase": keep[:, 6].astype(int).tolist(),
+            "flags": keep[:, 7].astype(int).tolist(),
+        }  # fmt: skip
+        json_tail = json.dumps(body, allow_nan=False)[1:]
+    if "binary" in encodings:
+        binary_tail = json.dumps({**shared, "n": keep.shape[0], "columns": list(TELEMETRY_COLUMNS)})[1:]
+        columns = np.ascontiguousarray(keep.T, dtype=BINARY_DTYPE).tobytes()  # column after column
+    return _Frame(keep.shape[0], json_tail, binary_tail, columns)
 
 
 def fanout_for(app_state, target) -> TelemetryFanout:

@@ -32,6 +32,8 @@ from .design_spec import (
     slot_size,
 )
 from .loop import (
+    BINARY_DTYPE,
+    BINARY_PREFIX,
     CONTROLLER_CODES,
     EventMsg,
     ForceSetpointRequest,
@@ -44,9 +46,11 @@ from .loop import (
     SelectorRequest,
     StateMsg,
     SwitchInfo,
+    TelemetryBinaryHeader,
     TelemetryConfig,
     TelemetryFrame,
     TelemetryHello,
+    split_binary_frame,
 )
 from .service import (
     ACTUATOR_FILE_REFUSED,
@@ -74,6 +78,8 @@ from .service import (
 __all__ = [
     "ACTUATOR_FILE_REFUSED",
     "ACTUATOR_FORMAT",
+    "BINARY_DTYPE",
+    "BINARY_PREFIX",
     "CONTROLLER_CODES",
     "DESIGN_FORMAT",
     "SPEC_FORMAT",
@@ -129,10 +135,12 @@ __all__ = [
     "SweepRequest",
     "SweepSummary",
     "SwitchInfo",
+    "TelemetryBinaryHeader",
     "TelemetryConfig",
     "TelemetryFrame",
     "TelemetryHello",
     "ValidationErrorResponse",
     "ValidationProblem",
     "slot_size",
+    "split_binary_frame",
 ]

@@ -6,7 +6,9 @@ Every quantity is SI: metres, volts, seconds, hertz, rad/s.
 
 from __future__ import annotations
 
+import json
 import math
+import struct
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -215,6 +217,76 @@ class TelemetryFrame(_Msg):
     )
 
 
+class TelemetryBinaryHeader(_Msg):
+    """The JSON header of a *binary* telemetry frame (``/ws/telemetry?encoding=binary``).
+
+    A binary frame carries what a :class:`TelemetryFrame` carries, as one
+    WebSocket binary message: a 4-byte little-endian unsigned length ``H``
+    (:data:`BINARY_PREFIX`), ``H`` bytes of this header as UTF-8 JSON, then
+    for each name of ``columns`` in order ``n`` little-endian IEEE-754
+    float64 (:data:`BINARY_DTYPE`; the codes of ``controller``, ``phase`` and
+    ``flags`` are exact in it). 64 bytes a sample instead of ~150 of JSON
+    text, and a client reads the columns without parsing a number
+    (``numpy.frombuffer(body, "<f8").reshape(len(columns), n)``).
+    :func:`split_binary_frame` checks a frame and splits it.
+    """
+
+    type: Literal["samples"] = "samples"
+    seq: int
+    first_sample: int
+    dt_s: float
+    send_time: float
+    sample_wall_time: float
+    overflow: bool
+    dropped: int
+    n: int = Field(ge=0, description="samples in every column")
+    columns: list[str] = Field(description="the columns that follow, in order (TELEMETRY_COLUMNS)")
+
+
+#: a binary telemetry frame starts with the length of its JSON header: 4 bytes, little-endian unsigned
+BINARY_PREFIX = struct.Struct("<I")
+#: every column of a binary telemetry frame: little-endian IEEE-754 float64
+BINARY_DTYPE = "<f8"
+_F8 = 8
+
+
+def split_binary_frame(data: bytes | bytearray | memoryview) -> tuple[TelemetryBinaryHeader, memoryview]:
+    """The header of a binary telemetry frame and its column bytes (``len(columns) * n`` float64).
+
+    Raises
+    ------
+    ValueError
+        Too short, a header that is not the documented JSON, or column bytes
+        of another length than the header announces (the message names which).
+
+    Examples
+    --------
+    >>> head = b'{"type":"samples","seq":1,"first_sample":0,"dt_s":0.001,"send_time":0.0,'
+    >>> head += b'"sample_wall_time":0.0,"overflow":false,"dropped":0,"n":1,"columns":["t_s"]}'
+    >>> header, body = split_binary_frame(BINARY_PREFIX.pack(len(head)) + head + struct.pack("<d", 0.25))
+    >>> header.n, struct.unpack("<d", body)
+    (1, (0.25,))
+    """
+    view = memoryview(data)
+    if len(view) < BINARY_PREFIX.size:
+        raise ValueError(f"a binary telemetry frame of {len(view)} bytes has no header length")
+    (h,) = BINARY_PREFIX.unpack_from(view)
+    end = BINARY_PREFIX.size + h
+    if end > len(view):
+        raise ValueError(f"the header announces {h} bytes, the frame holds {len(view) - BINARY_PREFIX.size}")
+    try:
+        header = TelemetryBinaryHeader.model_validate(json.loads(bytes(view[BINARY_PREFIX.size : end])))
+    except ValueError as exc:  # JSON or validation: both name the problem
+        raise ValueError(f"not a binary telemetry header: {exc}") from None
+    body = view[end:]
+    want = len(header.columns) * header.n * _F8
+    if len(body) != want:
+        raise ValueError(
+            f"{len(header.columns)} columns of {header.n} float64 need {want} bytes after the header, got {len(body)}"
+        )
+    return header, body
+
+
 #: the bits of ``flags``, as the compiled loop sets them (afm.simulation.kernel reads these)
 FLAG_SATURATED, FLAG_CRASH, FLAG_CONTACT, FLAG_RETRACTING, FLAG_RECORDING, FLAG_SENSOR_FAULT = 1, 2, 4, 8, 16, 32
 FLAG_GUARD_LIMITED = 64
@@ -230,6 +302,9 @@ class TelemetryHello(_Msg):
     loop_rate_hz: float
     rate_hz: float = Field(description="entries per second after decimation, as the client asked")
     decimation: int
+    encoding: Literal["json", "binary"] = Field(
+        "json", description="how the samples frames come: JSON text (TelemetryFrame) or binary (TelemetryBinaryHeader)"
+    )
     state: LoopState
 
 

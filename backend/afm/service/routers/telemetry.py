@@ -3,7 +3,11 @@
 Per rate (the client chooses it: one sample in ``decimation``), one
 producer reads the loop's telemetry ring every frame period and encodes the
 columnar frame once for every client of that rate
-(:mod:`afm.service.fanout`). The loop never waits for a client: one that
+(:mod:`afm.service.fanout`): as JSON text (:class:`TelemetryFrame`, the
+default, what a simple script reads) or, with ``?encoding=binary``, as a
+binary message of little-endian float64 columns behind a JSON header
+(:class:`TelemetryBinaryHeader`, what the UI reads). State, events and
+errors are JSON text either way. The loop never waits for a client: one that
 falls behind loses its oldest frames and its next frame says so
 (``overflow``, ``dropped``); one whose socket does not take a frame within
 ``SEND_TIMEOUT_S`` is dropped: it is sent nothing more, and its close frame
@@ -29,6 +33,7 @@ import asyncio
 import contextlib
 import json
 import time
+from typing import Literal
 
 from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect
 from fastapi.responses import JSONResponse
@@ -49,6 +54,8 @@ POLICY_VIOLATION = 1008
 TRY_AGAIN_LATER = 1013
 #: seconds a client refused for the client cap is told to wait
 RETRY_AFTER_S = 5
+#: how samples frames can be encoded (``?encoding=``)
+ENCODINGS = ("json", "binary")
 
 
 def _decimation(loop_rate: float, rate_hz: float) -> int:
@@ -56,7 +63,14 @@ def _decimation(loop_rate: float, rate_hz: float) -> int:
 
 
 @router.websocket("/ws/telemetry")
-async def telemetry(ws: WebSocket, rate_hz: float = Query(1000.0, gt=0, le=50000)) -> None:
+async def telemetry(
+    ws: WebSocket,
+    rate_hz: float = Query(1000.0, gt=0, le=50000),
+    encoding: str = Query("json", description="samples frames as JSON text (`json`) or binary (`binary`)"),
+) -> None:
+    if encoding not in ENCODINGS:  # refused here, not by the query's validation: that says 403 and nothing else
+        await _refuse(ws, f"encoding must be one of {', '.join(ENCODINGS)}, got {encoding[:40]!r}", 422)
+        return
     state = ws.app.state
     cap = state.settings.max_telemetry_clients
     serving = getattr(state, "telemetry_clients", 0)  # counted on the event loop: no lock needed
@@ -66,23 +80,23 @@ async def telemetry(ws: WebSocket, rate_hz: float = Query(1000.0, gt=0, le=50000
         return
     state.telemetry_clients = serving + 1
     try:
-        await _stream(ws, rate_hz)
+        await _stream(ws, rate_hz, encoding)
     finally:
         state.telemetry_clients -= 1
 
 
-async def _refuse(ws: WebSocket, reason: str) -> None:
-    """HTTP 503 before the upgrade; close code 1013 after it where the server cannot refuse an upgrade."""
+async def _refuse(ws: WebSocket, reason: str, status: int = 503) -> None:
+    """An HTTP answer before the upgrade (503 with ``Retry-After``: the client cap; 422: a bad query);
+    where the server cannot refuse an upgrade, close code 1013 (try again later) or 1008 after it."""
+    headers = {"Retry-After": str(RETRY_AFTER_S)} if status == 503 else {}
     try:
-        await ws.send_denial_response(
-            JSONResponse({"detail": reason}, status_code=503, headers={"Retry-After": str(RETRY_AFTER_S)})
-        )
+        await ws.send_denial_response(JSONResponse({"detail": reason}, status_code=status, headers=headers))
     except RuntimeError:  # no WebSocket denial response extension
         await ws.accept()
-        await ws.close(TRY_AGAIN_LATER, reason[:120])
+        await ws.close(TRY_AGAIN_LATER if status == 503 else POLICY_VIOLATION, reason[:120])
 
 
-async def _stream(ws: WebSocket, rate_hz: float) -> None:
+async def _stream(ws: WebSocket, rate_hz: float, encoding: Literal["json", "binary"]) -> None:
     app = ws.app
     target = app.state.target
     await ws.accept()
@@ -93,13 +107,14 @@ async def _stream(ws: WebSocket, rate_hz: float) -> None:
     events = hub.subscribe()
     fanout = fanout_for(app.state, target)
     loop_rate = fanout.loop_rate_hz
-    sub = fanout.subscribe(_decimation(loop_rate, rate_hz))
+    sub = fanout.subscribe(_decimation(loop_rate, rate_hz), encoding)
 
-    async def send_text(text: str) -> None:
-        await asyncio.wait_for(ws.send_text(text), SEND_TIMEOUT_S)
+    async def send_frame(frame: str | bytes) -> None:
+        sending = ws.send_bytes(frame) if isinstance(frame, bytes) else ws.send_text(frame)
+        await asyncio.wait_for(sending, SEND_TIMEOUT_S)
 
     async def send(obj: dict) -> None:
-        await send_text(json.dumps(obj, allow_nan=False))
+        await send_frame(json.dumps(obj, allow_nan=False))
 
     async def receive() -> None:
         errors, tokens, last = 0, CLIENT_MESSAGE_BURST, time.monotonic()
@@ -142,12 +157,14 @@ async def _stream(ws: WebSocket, rate_hz: float) -> None:
     close_code, close_reason = 1000, ""
     try:
         dec = sub.decimation
-        hello = TelemetryHello(loop_rate_hz=loop_rate, rate_hz=loop_rate / dec, decimation=dec, state=target.state())
+        hello = TelemetryHello(
+            loop_rate_hz=loop_rate, rate_hz=loop_rate / dec, decimation=dec, encoding=encoding, state=target.state()
+        )
         await send(hello.model_dump(mode="json"))
         next_state = 0.0
         while not reader.done():
-            for text in await sub.take(FRAME_PERIOD_S):
-                await send_text(text)
+            for frame in await sub.take(FRAME_PERIOD_S):
+                await send_frame(frame)
             while not events.empty():
                 await send(events.get_nowait())
             now = time.monotonic()

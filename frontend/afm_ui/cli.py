@@ -33,17 +33,11 @@ from collections.abc import Mapping
 from pathlib import Path
 from urllib.parse import urlsplit
 
+from afm_shared.paths import default_data_dir
+
 from .app import UIConfig, UIError, serve_ui
 
 EXIT_OK, EXIT_BAD_INPUT = 0, 2
-
-
-def default_data_dir(env: Mapping[str, str]) -> Path:
-    """The backend's default data folder (the same rule as ``afm serve``)."""
-    if env.get("AFM_DATA_DIR"):
-        return Path(env["AFM_DATA_DIR"])
-    base = Path(env["XDG_DATA_HOME"]) if env.get("XDG_DATA_HOME") else Path.home() / ".local" / "share"
-    return base / "afm"
 
 
 def resolve_token(env: Mapping[str, str], token_file: Path | None) -> tuple[str | None, str]:

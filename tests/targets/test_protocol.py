@@ -262,7 +262,8 @@ def test_one_backend_at_a_time(emu, raw_clients):
     assert first.hello["type"] == "hello", first.hello  # the previous test's client has left: not busy
     second = raw_clients(emu.port, hello=False, heartbeat=False)
     err = second.recv(10)
-    assert (err["type"], err["code"]) == ("error", "busy")
+    # the emulator's log says what it did with each connection, should the answer not be "busy"
+    assert err is not None and (err["type"], err["code"]) == ("error", "busy"), (err, emu.proc.output())
     assert first.request(lambda i: Ping(id=i, t=0.0))["type"] == "ack"
 
 

@@ -1,9 +1,11 @@
-"""The simulated target's loop thread does the loop and nothing slow: the PID tuning runs beside it."""
+"""The loop runner (SimTarget): its thread does the loop and nothing slow; what an owner adapts, what it lands."""
 
 from __future__ import annotations
 
 import threading
 import time
+
+import pytest
 
 import afm.protocols.supervisor as supervisor_module
 from afm.design import load_design
@@ -42,3 +44,45 @@ def test_the_pid_tuning_runs_off_the_loop_thread_and_the_loop_advances_meanwhile
         assert target.state().mode == "in_contact_region"
     finally:
         target.stop()
+
+
+def test_the_loop_runner_adapts_every_simulator_it_builds_and_lands_only_the_plans_it_was_given():
+    from afm.protocols.plan import load_protocol
+    from afm.targets.base import CommandRefused
+
+    built = []
+
+    def adapt(sim):
+        built.append(sim)
+        sim.set_safety(-0.9, 4.0)  # what an upload would change: the target runs these limits
+        return {"c1": 0.0, "c2": 1e-12}
+
+    design = load_design()
+    target = SimTarget(design, "paper-default", adapt=adapt, protocols={"mine": load_protocol("protocol-ii")})
+    assert built == [target.sim] and target.adaptation == {"c1": 0.0, "c2": 1e-12}
+    assert target.state().limits.crash_delta_f_hz == -0.9  # the snapshot shows the adapted simulator
+    with pytest.raises(CommandRefused, match=r"protocol 'protocol-iii' was not uploaded \(uploaded: mine\)"):
+        target.land("protocol-iii")
+    # another design: built again, adapted by the new hook, and the new plans replace the old
+    target.load_design(
+        design, "again", adapt=lambda sim: {"c1": 2.0, "c2": 2.0}, protocols={"other": load_protocol("protocol-ii")}
+    )
+    assert len(built) == 1 and target.adaptation == {"c1": 2.0, "c2": 2.0} and target.state().design_id == "again"
+    with pytest.raises(CommandRefused, match=r"uploaded: other\)"):
+        target.land("mine")
+
+
+def test_a_fault_retract_is_reported_whether_or_not_the_tip_had_to_move():
+    target = SimTarget(load_design(), "paper-default")
+    events: list[dict] = []
+    target.subscribe(events.append)
+    # retracted and idle: nothing moves, the fault is reported all the same
+    assert target.retract_as_fault("link lost: test", "the target's watchdog", "link_lost") is False
+    assert events[-1]["kind"] == "fault" and events[-1]["message"] == "link lost: test; the tip was already retracted"
+    assert events[-1]["detail"] == {"reason": "link_lost"}
+    # approaching: the retract sequence takes over, as a fault, and the state says so before the call returns
+    target.land()
+    assert target.state().mode == "approaching"
+    assert target.retract_as_fault("link lost: again", "the target's watchdog", "link_lost") is True
+    st = target.state()
+    assert st.mode == "retracting" and st.last_fault == "link lost: again; tip retracted by the target's watchdog"

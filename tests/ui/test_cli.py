@@ -10,8 +10,9 @@ from pathlib import Path
 
 import pytest
 
+from afm_shared.paths import default_data_dir
 from afm_ui.app import UIConfig, UIError, start_viser
-from afm_ui.cli import build_parser, default_data_dir, resolve_token
+from afm_ui.cli import build_parser, resolve_token
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Literal
 
 from afm.errors import AFMError
+from afm_shared.paths import default_data_dir
 
 
 class SettingsError(AFMError):
@@ -59,14 +60,6 @@ def parse_target(text: str) -> TargetSpec:
     if not m or not 1 <= port <= 65535:
         raise SettingsError(f"target must be 'sim' or 'tcp://HOST:PORT' with PORT in 1..65535, got {text!r}")
     return TargetSpec("tcp", m["ip6"] or m["host"], port)
-
-
-def default_data_dir(env: Mapping[str, str]) -> Path:
-    """``$AFM_DATA_DIR``, else ``$XDG_DATA_HOME/afm``, else ``~/.local/share/afm``."""
-    if env.get("AFM_DATA_DIR"):
-        return Path(env["AFM_DATA_DIR"])
-    base = Path(env["XDG_DATA_HOME"]) if env.get("XDG_DATA_HOME") else Path.home() / ".local" / "share"
-    return base / "afm"
 
 
 @dataclass(frozen=True)

@@ -2,8 +2,8 @@
 
 It stands in for the real-time board. The loop is :class:`afm.targets.sim.SimTarget`
 (the reference implementation: same supervisor, same safety rules, paced to
-real time in its own thread), subclassed to run what the backend *uploaded*:
-the simulator is built from the uploaded design, then its discrete
+real time in its own thread), composed to run what the backend *uploaded*
+(:func:`emulated_loop`): the simulator is built from the uploaded design, then its discrete
 controllers are compared with the uploaded ones (a difference is reported)
 and replaced by them, as are the force PID, the safety limits and the
 protocols. Before the first upload there is no loop: the tip is held
@@ -212,80 +212,18 @@ def apply_upload(sim: Simulator, inst: Installed) -> dict[str, float]:
 # --- the loop -----------------------------------------------------------------------------------
 
 
-class EmulatedLoop(SimTarget):
-    """:class:`SimTarget` running an uploaded controller set, protocols and limits."""
+def emulated_loop(inst: Installed, config: SimConfig) -> SimTarget:
+    """The target's loop: the reference loop runner (:class:`SimTarget`) running what was uploaded.
 
-    kind = "emulator"
+    Every simulator it builds gets the uploaded controllers, force PID and
+    limits (:func:`apply_upload`; the mismatch report is its
+    ``adaptation``), and it lands only with the uploaded protocols.
+    """
+    return SimTarget(inst.design, inst.design_id, config, adapt=_installer(inst), protocols=inst.protocols)
 
-    def __init__(self, inst: Installed, config: SimConfig):
-        self._inst = inst
-        self.mismatch: dict[str, float] = {}
-        super().__init__(inst.design, inst.design_id, config)
 
-    @property
-    def installed(self) -> Installed:
-        return self._inst
-
-    def _install(self, design: DesignDocument, design_id: str) -> None:
-        super()._install(design, design_id)
-        self.mismatch = apply_upload(self.sim, self._inst)
-        self._update_snapshot()
-
-    def install(self, inst: Installed) -> dict[str, float]:
-        """A new upload (``load_design``): only with the tip retracted; returns the mismatch report."""
-
-        def go() -> dict[str, float]:
-            if self.mode not in ("retracted", "fault") or not self.sim.fine_retracted:
-                raise CommandRefused(
-                    f"a design can only be loaded with the tip retracted (now {self.mode.replace('_', ' ')})"
-                )
-            self._inst = inst
-            self._install(inst.design, inst.design_id)
-            self._event("design_loaded", f"design {inst.design_id} loaded into the target", design_id=inst.design_id)
-            return self.mismatch
-
-        return self._call(go, timeout=30.0)
-
-    def land(self, protocol: str = "protocol-iii") -> None:
-        """Run an *uploaded* protocol (the target knows no other)."""
-        proto = self._inst.protocols.get(protocol)
-        if proto is None:
-            raise CommandRefused(
-                f"protocol {protocol!r} was not uploaded (uploaded: {', '.join(sorted(self._inst.protocols))})"
-            )
-
-        self._land(proto)
-
-    def _call(self, fn, timeout: float = 5.0):
-        # the snapshot is refreshed with the command, in the loop thread: the state the target sends before
-        # its acknowledgement already shows the command's effect (read-your-writes for the backend)
-        def then_snapshot():
-            result = fn()
-            self._update_snapshot()
-            return result
-
-        return super()._call(then_snapshot, timeout)
-
-    def link_lost(self, reason: str) -> bool:
-        """Watchdog: retract by the supervisor's retract sequence, as a fault. True when the tip had to move."""
-        message = f"link lost: {reason}; tip retracted by the target's watchdog"
-
-        def go() -> bool:
-            idle = self.sup is None or self.sup.finished
-            if idle and self.mode in ("retracted", "fault") and self.sim.fine_retracted:
-                self._event("fault", f"link lost: {reason}; the tip was already retracted", reason="link_lost")
-                return False
-            self._sweep_end("interrupted", message)
-            if self.sup is None:  # nothing running: a supervisor just for the retract sequence
-                self.sup = self._safety_supervisor()
-            self.sup.fault(message)
-            self.selector, self.mode, self.last_fault = "controller2", "retracting", message
-            return True
-
-        return self._call(go)
-
-    def model_description(self) -> dict:
-        return {**super().model_description(), "target": "emulator", "design_id": self.design_id}
+def _installer(inst: Installed) -> Callable[[Simulator], dict[str, float]]:
+    return lambda sim: apply_upload(sim, inst)
 
 
 # --- one backend connection ---------------------------------------------------------------------
@@ -556,7 +494,8 @@ class Emulator:
     def __init__(self, config: SimConfig, *, watchdog_s: float = WATCHDOG_S):
         self.config = config
         self.watchdog_s = watchdog_s
-        self.loop: EmulatedLoop | None = None
+        self.loop: SimTarget | None = None
+        self.installed: Installed | None = None  # what the loop runs
         self.session: _Session | None = None
         self._backlog: deque[Event] = deque(maxlen=BACKLOG_LIMIT)
         self._lock = threading.RLock()
@@ -729,17 +668,20 @@ class Emulator:
         loop = self.loop
         installed = True
         if loop is None:
-            loop = EmulatedLoop(inst, self.config)
+            loop = emulated_loop(inst, self.config)
             loop.subscribe(self._on_event)
             loop.start()
-            self.loop = loop
+            self.loop, self.installed = loop, inst
             log.info("design %s uploaded: loop running at %g Hz", inst.design_id, self.config.sample_rate_hz)
-        elif msg.mode == "sync" and loop.installed.digest == inst.digest:
+        elif msg.mode == "sync" and self.installed.digest == inst.digest:
             installed = False  # a reconnecting backend: the loop goes on as it is
-        else:
-            loop.install(inst)
+        else:  # only with the tip retracted (refused otherwise)
+            loop.load_design(
+                inst.design, inst.design_id, adapt=_installer(inst), protocols=inst.protocols, where="the target"
+            )
+            self.installed = inst
             log.info("design %s uploaded", inst.design_id)
-        mismatch = loop.mismatch
+        mismatch = loop.adaptation
         worst = max(mismatch.values(), default=0.0)
         if installed and worst > MISMATCH_RTOL:
             log.warning("uploaded controllers differ from this target's discretisation: %s", mismatch)
@@ -752,7 +694,8 @@ class Emulator:
         return {
             "design_id": inst.design_id, "installed": installed, "digest": inst.digest,
             "mismatch": {k: (v if np.isfinite(v) else None) for k, v in mismatch.items()},
-            "mismatch_detected": worst > MISMATCH_RTOL, "description": loop.model_description(),
+            "mismatch_detected": worst > MISMATCH_RTOL,
+            "description": {**loop.model_description(), "target": "emulator", "design_id": loop.design_id},
         }  # fmt: skip
 
     # --- events, links, watchdog ---------------------------------------------------------------
@@ -791,7 +734,7 @@ class Emulator:
                     if not (loop.mode in ("retracted", "fault") and loop.sim.fine_retracted):
                         loop.retract("backend disconnected")
                     log.info("backend left: %s", reason)
-                elif loop.link_lost(reason):
+                elif loop.retract_as_fault(f"link lost: {reason}", "the target's watchdog", "link_lost"):
                     log.warning("link lost (%s): tip retracted", reason)
                 else:
                     log.warning("link lost (%s); the tip was already retracted", reason)

@@ -24,13 +24,13 @@ import queue
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
 
 import numpy as np
 
 from afm.errors import AFMError
-from afm.protocols.plan import load_protocol
+from afm.protocols.plan import Protocol, load_protocol
 from afm.protocols.supervisor import RETRACT_PHASES, Supervisor, sim_margins
 from afm.protocols.sweep import cycles, sweep_center, sweep_protocol
 from afm.simulation import kernel as kn
@@ -47,8 +47,30 @@ def telemetry_rows(rows: np.ndarray) -> np.ndarray:
     return rows[:, [kn.C_T, kn.C_Z, kn.C_REF, kn.C_DF, kn.C_U, kn.C_CTRL, kn.C_PHASE, kn.C_FLAGS]]
 
 
+#: what a loop runner lets its owner change in each simulator it builds (e.g. the controllers a target was
+#: uploaded); returns a report kept as :attr:`SimTarget.adaptation`
+Adapt = Callable[[Simulator], dict[str, float]]
+
+
 class SimTarget:
-    """Simulated AFM behind the :class:`afm.targets.base.Target` protocol."""
+    """Simulated AFM behind the :class:`afm.targets.base.Target` protocol: the loop runner, paced to real time.
+
+    Parameters
+    ----------
+    design : DesignDocument
+        The controllers, compensators and force PID to run.
+    design_id : str
+        Its id in the store (reported in the state).
+    config : SimConfig, optional
+        The simulated instrument; the bundled one by default.
+    adapt : callable, optional
+        Called with every simulator built for a design (at start and at each
+        :meth:`load_design`) before it runs: the emulator installs what the
+        backend uploaded with it. Its report is :attr:`adaptation`.
+    protocols : mapping, optional
+        The plans :meth:`land` may run, by name; by default the bundled ones
+        and plan files (:func:`afm.protocols.plan.load_protocol`).
+    """
 
     kind = "sim"
     address = None
@@ -59,10 +81,14 @@ class SimTarget:
         design_id: str,
         config: SimConfig | None = None,
         *,
+        adapt: Adapt | None = None,
+        protocols: Mapping[str, Protocol] | None = None,
         tick_s: float = 1e-3,
         max_lag_s: float = 5e-3,
         ring_capacity: int = 1 << 19,
     ):
+        self._adapt, self._protocols = adapt, protocols
+        self.adaptation: dict[str, float] = {}
         self.config = config or load_sim_config()
         self.tick_s, self.max_lag_s = tick_s, max_lag_s
         self.telemetry = TelemetryRing(ring_capacity)
@@ -80,6 +106,8 @@ class SimTarget:
     def _install(self, design: DesignDocument, design_id: str) -> None:
         self.design, self.design_id = design, design_id
         self.sim = Simulator(design, config=self.config)
+        if self._adapt is not None:
+            self.adaptation = self._adapt(self.sim)
         self.sim.set_reference("hold", value=0.0)
         self.sim.advance(10)  # loads the compiled loop now, not in the first real-time tick
         self.sup: Supervisor | None = None
@@ -211,8 +239,10 @@ class SimTarget:
 
     # --- commands (any thread; carried out by the loop thread) -------------------------------
     def _call(self, fn, timeout: float = 5.0):
-        if not self.online:
-            return fn()
+        if not self.online:  # not started (or stopped): nothing else touches the simulator
+            result = fn()
+            self._update_snapshot()
+            return result
         fut: Future = Future()
         self._commands.put((fn, fut))
         return fut.result(timeout=timeout)
@@ -224,7 +254,11 @@ class SimTarget:
             except queue.Empty:
                 return
             try:
-                fut.set_result(fn())
+                result = fn()
+                # the snapshot with the command's effect before its caller hears back: whoever is told the
+                # command was done (an HTTP answer, the emulator's ack) and reads the state sees it done
+                self._update_snapshot()
+                fut.set_result(result)
             except Exception as exc:  # a refused command goes back to its caller; the loop goes on
                 fut.set_exception(exc)
 
@@ -242,8 +276,16 @@ class SimTarget:
         self.sup = sup  # only once it started: a refused start leaves the running supervisor in charge
 
     def land(self, protocol: str = "protocol-iii") -> None:
-        """Run a bundled protocol (or a plan file) from the retracted state."""
-        self._land(load_protocol(protocol))
+        """Run a plan from the retracted state: one of ``protocols`` if given, else a bundled one or a plan file."""
+        if self._protocols is None:
+            self._land(load_protocol(protocol))
+            return
+        plan = self._protocols.get(protocol)
+        if plan is None:
+            raise CommandRefused(
+                f"protocol {protocol!r} was not uploaded (uploaded: {', '.join(sorted(self._protocols))})"
+            )
+        self._land(plan)
 
     def _land(self, protocol) -> None:
         def go():
@@ -271,6 +313,29 @@ class SimTarget:
             self.mode = "retracting"
 
         self._call(go)
+
+    def retract_as_fault(self, cause: str, by: str, reason: str) -> bool:
+        """Retract by the supervisor's retract sequence, reported as a fault (a lost link, a watchdog).
+
+        ``cause`` says what happened, ``by`` who retracts, ``reason`` goes in
+        the fault event's detail. Returns True when the tip had to move,
+        False when it was already retracted (the fault is reported either way).
+        """
+        message = f"{cause}; tip retracted by {by}"
+
+        def go() -> bool:
+            idle = self.sup is None or self.sup.finished
+            if idle and self.mode in ("retracted", "fault") and self.sim.fine_retracted:
+                self._event("fault", f"{cause}; the tip was already retracted", reason=reason)
+                return False
+            self._sweep_end("interrupted", message)
+            if self.sup is None:  # nothing running: a supervisor just for the retract sequence
+                self.sup = self._safety_supervisor()
+            self.sup.fault(message)
+            self.selector, self.mode, self.last_fault = "controller2", "retracting", message
+            return True
+
+        return self._call(go)
 
     def set_selector(self, position: str) -> SwitchInfo | None:
         """Fig. 20a's selector: controller 2 or force control (bumpless: the jump is measured)."""
@@ -329,14 +394,28 @@ class SimTarget:
 
         return self._call(go)
 
-    def load_design(self, design: DesignDocument, design_id: str) -> None:
+    def load_design(
+        self,
+        design: DesignDocument,
+        design_id: str,
+        *,
+        adapt: Adapt | None = None,
+        protocols: Mapping[str, Protocol] | None = None,
+        where: str = "the live loop",
+    ) -> None:
+        """Run another design (tip retracted only); ``adapt`` and ``protocols`` replace the ones given at start."""
+
         def go():
             if self.mode not in ("retracted", "fault") or not self.sim.fine_retracted or self.sim.withdrawing:
                 raise CommandRefused(
                     f"a design can only be loaded with the tip retracted (now {self.mode.replace('_', ' ')})"
                 )
+            if adapt is not None:
+                self._adapt = adapt
+            if protocols is not None:
+                self._protocols = protocols
             self._install(design, design_id)
-            self._event("design_loaded", f"design {design_id} loaded into the live loop", design_id=design_id)
+            self._event("design_loaded", f"design {design_id} loaded into {where}", design_id=design_id)
 
         self._call(go, timeout=30.0)
 

@@ -23,11 +23,11 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from afm.cli import dashboard, design, emulator, robustness, serve, simulate, ui
+    from afm.cli import dashboard, design, emulator, identify, robustness, serve, simulate, ui
 
     parser = _Parser(prog="afm", description="Robust hybrid control of an AFM Z actuator.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    for module in (design, simulate, robustness, serve, emulator, ui, dashboard):
+    for module in (design, simulate, robustness, identify, serve, emulator, ui, dashboard):
         module.register(sub)
     return parser
 

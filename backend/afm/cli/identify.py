@@ -1,0 +1,56 @@
+"""``afm identify``: the actuator model (``afm-actuator/1``) of a lab's own stage, from its measurement records."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from afm.errors import AFMError
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "identify",
+        help="identify the actuator (modes, delay, static-gain range) from measurement records",
+        description="Fit the actuator model the robust synthesis designs on from records in afm-record-csv/1 "
+        "(time_s, u_v, z_m): dynamics records (small-signal excitation) give the modes and the delay, hysteresis "
+        "records (quasi-static sweeps) the static gain's range. docs/identification.md explains the method.",
+    )
+    p.add_argument("--from", dest="records", type=Path, nargs="+", required=True, metavar="CSV", help="records")
+    p.add_argument("--out", type=Path, required=True, help="write the identified actuator model (JSON) here")
+    p.add_argument("--base", type=Path, help="actuator file the limits (amplifier, travel, encoder) come from")
+    p.add_argument("--modes", type=int, default=3, help="modes to fit in each dynamics record (default 3)")
+    p.add_argument("--name", help="name of the identified model")
+    p.add_argument("--report", type=Path, metavar="DIR", help="write the evidence: evidence.json and PNG figures")
+    p.set_defaults(run=run_identify)
+
+
+def run_identify(args) -> int:
+    from afm.identification import identify, read_records
+    from afm.model.actuator import load_actuator
+
+    if not 1 <= args.modes <= 10:
+        raise AFMError(f"--modes must be between 1 and 10, got {args.modes}")
+    if not args.out.parent.is_dir():
+        raise AFMError(f"the folder of --out {args.out} does not exist")
+    base = load_actuator(args.base)
+    result = identify(read_records(args.records), base, n_modes=args.modes, name=args.name)
+    a = result.actuator
+    args.out.write_text(json.dumps(a.model_dump(mode="json"), indent=2) + "\n")
+    fs = ", ".join(f"{x.name} {x.fundamental_hz:.1f} Hz" for x in a.actuators)
+    print(f"stages: {fs}")
+    for i, m in enumerate(a.modes, 1):
+        print(f"mode {i}: ratio {m.frequency_ratio:.3f}, damping {m.damping_ratio:.4f}, participation "
+              f"{m.participation:.3f}")  # fmt: skip
+    g, d = a.static_gain_m_per_v, a.delay_s
+    print(f"static gain {g.min * 1e9:.2f} .. {g.max * 1e9:.2f} nm/V; delay {d.min * 1e6:.1f} .. {d.max * 1e6:.1f} us")
+    for note in result.notes:
+        print(f"note: {note}")
+    if args.report is not None:
+        from afm.identification.report import write_report
+
+        args.report.mkdir(parents=True, exist_ok=True)
+        write_report(result, args.report)
+        print(f"evidence: {args.report / 'evidence.json'} and figures")
+    print(f"wrote {args.out}")
+    return 0

@@ -1,0 +1,192 @@
+"""Measurement records of the Z actuator (format ``afm-record-csv/1``): reading and checking them.
+
+A record is what a lab measured on its stage, with this product or other
+equipment: the voltage applied and the position read, sampled uniformly::
+
+    # format: afm-record-csv/1
+    # experiment: dynamics          (or: hysteresis)
+    # stage: stage A                (records of one stage are fitted together)
+    time_s,u_v,z_m
+    0.0,20.0,4.12e-07
+    2e-05,20.3,4.13e-07
+    ...
+
+``dynamics``: a small-signal excitation (multisine, chirp or noise) around
+an offset, sampled fast enough for the modes (tens of kHz); ``hysteresis``:
+slow voltage sweeps (triangles at several offsets and amplitudes) whose
+local slopes bound the static gain. Any other ``# key: value`` line is kept
+as metadata. SI units: s, V, m.
+
+Every problem is an :class:`IdentificationError` naming the file and what is
+wrong (a record that cannot carry a model is refused, never fitted).
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from afm.errors import AFMError
+
+RECORD_FORMAT = "afm-record-csv/1"
+COLUMNS = ("time_s", "u_v", "z_m")
+Experiment = Literal["dynamics", "hysteresis"]
+#: fewest samples a record may have (a dynamics record needs many more to resolve its modes)
+MIN_SAMPLES = 200
+#: sampling may jitter by this fraction of its period (a logger's clock), not more
+MAX_JITTER = 0.01
+#: a position that sits at its extreme in more than this fraction of a record, and ``CLIPPED_PILE_UP`` times as
+#: often as at the level next to it (when the levels before were visited less and less), is clipped
+MAX_CLIPPED_FRACTION = 0.01
+CLIPPED_PILE_UP = 1.5
+
+
+class IdentificationError(AFMError):
+    """A record, or a set of records, that cannot give a model (the message says which and why)."""
+
+
+@dataclass(frozen=True)
+class Record:
+    """One checked record: uniform samples of the applied voltage and the measured position."""
+
+    path: str
+    experiment: Experiment
+    stage: str
+    time_s: np.ndarray
+    u_v: np.ndarray
+    z_m: np.ndarray
+    metadata: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def dt_s(self) -> float:
+        return float((self.time_s[-1] - self.time_s[0]) / (self.time_s.size - 1))
+
+    @property
+    def sample_rate_hz(self) -> float:
+        return 1.0 / self.dt_s
+
+    def __len__(self) -> int:
+        return self.time_s.size
+
+
+def read_record(path: str | Path) -> Record:
+    """Read and check one ``afm-record-csv/1`` file.
+
+    Raises
+    ------
+    IdentificationError
+        Missing or unreadable file, wrong format or columns, a value that is
+        not a finite number, too few samples, time not uniform, or a clipped
+        position; the message names the file (and the line where it helps).
+
+    Examples
+    --------
+    >>> import tempfile, os
+    >>> f = tempfile.NamedTemporaryFile("w", suffix=".csv", delete=False)
+    >>> _ = f.write("# format: afm-record-csv/1\\n# experiment: hysteresis\\n# stage: A\\ntime_s,u_v,z_m\\n")
+    >>> _ = f.write("".join(f"{k * 1e-3},{k * 0.1},{k * 1.2e-9 + (k % 3) * 1e-10}\\n" for k in range(300)))
+    >>> f.close()
+    >>> r = read_record(f.name)
+    >>> r.experiment, r.stage, len(r), round(r.sample_rate_hz)
+    ('hysteresis', 'A', 300, 1000)
+    >>> os.unlink(f.name)
+    """
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise IdentificationError(f"record {p} does not exist") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise IdentificationError(f"record {p} cannot be read: {exc}") from None
+    meta: dict[str, str] = {}
+    lines = text.splitlines()
+    body_start = 0
+    for i, line in enumerate(lines):
+        if not line.startswith("#"):
+            body_start = i
+            break
+        key, sep, value = line[1:].partition(":")
+        if sep:
+            meta[key.strip()] = value.strip()
+    else:
+        raise IdentificationError(f"record {p} has no header line {','.join(COLUMNS)}")
+    if meta.get("format") != RECORD_FORMAT:
+        raise IdentificationError(f"record {p}: '# format: {RECORD_FORMAT}' expected, got {meta.get('format')!r}")
+    experiment = meta.get("experiment")
+    if experiment not in ("dynamics", "hysteresis"):
+        raise IdentificationError(f"record {p}: '# experiment:' must be dynamics or hysteresis, got {experiment!r}")
+    stage = meta.get("stage") or "stage 1"
+    rows = list(csv.reader(lines[body_start:]))
+    header = [h.strip() for h in rows[0]] if rows else []
+    if sorted(header) != sorted(COLUMNS):
+        raise IdentificationError(f"record {p}: columns must be {', '.join(COLUMNS)}, got {', '.join(header)}")
+    order = [header.index(c) for c in COLUMNS]
+    data = np.empty((len(rows) - 1, 3))
+    for k, row in enumerate(rows[1:]):
+        try:
+            data[k] = [float(row[j]) for j in order]
+        except (ValueError, IndexError):
+            raise IdentificationError(
+                f"record {p}, line {body_start + k + 2}: three numbers expected, got {','.join(row)!r}"
+            ) from None
+    if data.shape[0] < MIN_SAMPLES:
+        raise IdentificationError(f"record {p} has {data.shape[0]} samples; at least {MIN_SAMPLES} are needed")
+    if not np.isfinite(data).all():
+        bad = int(np.argmax(~np.isfinite(data).all(axis=1)))
+        raise IdentificationError(f"record {p}, line {body_start + bad + 2}: a value is not a finite number")
+    t, u, z = data.T
+    dt = np.diff(t)
+    period = (t[-1] - t[0]) / (t.size - 1)
+    if period <= 0 or np.max(np.abs(dt - period)) > MAX_JITTER * period:
+        raise IdentificationError(
+            f"record {p}: time_s must increase by one sampling period (jitter at most {MAX_JITTER:.0%}); "
+            f"steps range {dt.min():.3g} .. {dt.max():.3g} s"
+        )
+    _check_not_clipped(p, z)
+    return Record(str(p), experiment, stage, t, u, z, meta)
+
+
+def _check_not_clipped(p: Path, z: np.ndarray) -> None:
+    """Refuse a record whose position piles up at its extreme: a clipped record.
+
+    A quantised sensor dwells on every level it passes. Under a multisine,
+    chirp or noise the levels are visited less and less often towards the
+    extremes; a clipped record breaks that trend with a pile-up on its last
+    level (the stage or the sensor at a limit). (A pure sine dwells longest
+    at its crests by nature; it is not refused, nor checked, by this rule.)
+    """
+    levels, counts = np.unique(z, return_counts=True)
+    if levels.size < 2:
+        raise IdentificationError(f"record {p}: z_m never changes: nothing was excited or measured")
+    if levels.size < 4:
+        return  # too few levels to see a trend
+    for end, (n_end, n_next, n_before) in ((levels[-1], counts[:-4:-1]), (levels[0], counts[:3])):
+        if n_end > MAX_CLIPPED_FRACTION * z.size and n_end > CLIPPED_PILE_UP * n_next and n_next <= n_before:
+            raise IdentificationError(
+                f"record {p}: z_m sits at {end:.4g} m in {n_end / z.size:.1%} of the samples, "
+                f"{n_end / n_next:.1f} times as often as at the next level (the sensor or the stage at a "
+                "limit): a saturated record cannot be fitted; measure again inside the range"
+            )
+
+
+def read_records(paths: list[str | Path]) -> list[Record]:
+    """Read and check several records (each as :func:`read_record`)."""
+    if not paths:
+        raise IdentificationError("no record given")
+    return [read_record(p) for p in paths]
+
+
+def write_record(
+    path: str | Path, experiment: Experiment, stage: str, t: np.ndarray, u: np.ndarray, z: np.ndarray, **meta: str
+) -> Path:
+    """Write a record in ``afm-record-csv/1`` (what :func:`read_record` reads back)."""
+    p = Path(path)
+    head = [f"# format: {RECORD_FORMAT}", f"# experiment: {experiment}", f"# stage: {stage}"]
+    head += [f"# {k}: {v}" for k, v in meta.items()]
+    body = "\n".join(f"{a!r},{b!r},{c!r}" for a, b, c in zip(t.tolist(), u.tolist(), z.tolist()))
+    p.write_text("\n".join([*head, ",".join(COLUMNS), body]) + "\n", encoding="utf-8")
+    return p

@@ -1,0 +1,162 @@
+"""Identification on hidden actuators: the fit finds what the records' truth was, and refuses records that cannot tell.
+
+Targets (issue "Commission your own AFM"): fundamental within 3 %, static
+gain range within 5 %, delay within 20 us, damping within 30 %.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from afm.identification import IdentificationError, identify, read_record, read_records
+from afm.identification.records import write_record
+from afm.model.actuator import load_actuator, parse_actuator
+
+from .truth import HiddenActuator, dynamics_record, hysteresis_record
+
+HIDDEN = {
+    # stiffer and more damped than the bundled stage, a longer delay, a softer gain range
+    "three stages, 2.6-3.6 kHz": HiddenActuator(
+        (3100.0, 2600.0, 3600.0), (1.0, 2.4, 4.9), (0.03, 0.02, 0.012), (0.8, 0.12, 0.08), 10e-9, 27e-9, 140e-6
+    ),
+    # softer and lightly damped, another mode shape, a short delay, a stiffer gain range
+    "two stages, 1.8-2.1 kHz": HiddenActuator(
+        (1800.0, 2100.0), (1.0, 3.1, 6.0), (0.015, 0.01, 0.008), (0.9, 0.07, 0.03), 15e-9, 40e-9, 60e-6
+    ),
+}
+
+
+def _records(tmp, hidden: HiddenActuator, seed: int) -> list:
+    paths = []
+    for i in range(len(hidden.fundamentals_hz)):
+        paths.append(dynamics_record(tmp / f"dynamics-{i}.csv", hidden, i, seed=seed + i))
+        paths.append(hysteresis_record(tmp / f"hysteresis-{i}.csv", hidden, i, seed=seed + 100 + i))
+    return paths
+
+
+@pytest.fixture(scope="module", params=list(HIDDEN), ids=list(HIDDEN))
+def identified(request, tmp_path_factory):
+    hidden = HIDDEN[request.param]
+    folder = tmp_path_factory.mktemp("records")
+    paths = _records(folder, hidden, seed=7)
+    return hidden, paths, identify(read_records(paths), load_actuator())
+
+
+def test_the_identified_model_is_the_hidden_one_within_the_targets(identified):
+    hidden, _, result = identified
+    a = result.actuator
+    found = [x.fundamental_hz for x in a.actuators]
+    assert len(found) == len(hidden.fundamentals_hz)
+    # stages are listed by name, the truth by index: "stage 1", "stage 2", ...
+    for x in a.actuators:
+        true = hidden.fundamentals_hz[int(x.name.split()[-1]) - 1]
+        assert abs(x.fundamental_hz / true - 1) < 0.03, (x, true)
+    assert abs(a.static_gain_m_per_v.min / hidden.slope_min_m_per_v - 1) < 0.05
+    assert abs(a.static_gain_m_per_v.max / hidden.slope_max_m_per_v - 1) < 0.05
+    assert a.delay_s.min - 20e-6 < hidden.delay_s < a.delay_s.max + 20e-6
+    for m, ratio, zeta, part in zip(a.modes, hidden.ratios, hidden.damping, hidden.participation, strict=True):
+        assert abs(m.frequency_ratio / ratio - 1) < 0.03
+        assert abs(m.damping_ratio / zeta - 1) < 0.30
+        assert abs(m.participation - part) < 0.02
+    # the nominal model is the paper's choice: the stiffest stage, the softest gain, the longest delay
+    assert a.actuators[a.nominal.actuator - 1].fundamental_hz == max(found)
+    assert a.nominal.static_gain_m_per_v == a.static_gain_m_per_v.min and a.nominal.delay_s == a.delay_s.max
+    assert a.limits == load_actuator().limits  # not identified: the base file's
+
+
+def test_every_fit_says_how_sure_it_is(identified):
+    hidden, _, result = identified
+    for d in result.dynamics:
+        assert d.residual_rms < 0.1  # relative complex error over the coherent bins
+        assert 0 < d.delay_ci_s < 5e-6 and abs(d.delay_s - hidden.delay_s) < 3 * d.delay_ci_s + 1e-6
+        for m in d.modes:
+            assert 0 < m.frequency_ci_hz < 0.01 * m.frequency_hz and 0 < m.damping_ci < 0.3 * m.damping_ratio
+    evidence = result.evidence()
+    assert len(evidence["dynamics"]) == len(evidence["hysteresis"]) == len(hidden.fundamentals_hz)
+    assert json.loads(json.dumps(evidence)) == evidence  # plain JSON data
+
+
+def test_the_cli_writes_a_model_the_product_loads_and_the_evidence(identified, tmp_path):
+    _, paths, result = identified
+    out = tmp_path / "identified.json"
+    r = subprocess.run(
+        [sys.executable, "-m", "afm.cli", "identify", "--from", *map(str, paths), "--out", str(out),
+         "--report", str(tmp_path / "evidence")],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert "static gain" in r.stdout and "delay" in r.stdout
+    model = parse_actuator(json.loads(out.read_text()), source=str(out))
+    assert model == result.actuator  # the command and the library give the same model
+    for name in ("frequency_responses.png", "hysteresis.png"):
+        png = tmp_path / "evidence" / name
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    assert json.loads((tmp_path / "evidence" / "evidence.json").read_text()) == result.evidence()
+
+
+HIDDEN_ONE = HIDDEN["three stages, 2.6-3.6 kHz"]
+
+
+def test_a_record_without_enough_excitation_is_refused_not_fitted(tmp_path):
+    p = dynamics_record(tmp_path / "weak.csv", HIDDEN_ONE, 0, seed=1, rms_v=0.002)  # under the encoder's step
+    with pytest.raises(IdentificationError, match="too little excitation or too much noise"):
+        identify([read_record(p)], load_actuator())
+
+
+def test_a_mode_beyond_the_excited_band_is_named_not_guessed(tmp_path):
+    # the multisine reaches 22 kHz: the third mode of a 5 kHz stage (24.5 kHz) is beyond it
+    fast = HiddenActuator((5000.0,), (1.0, 2.4, 4.9), (0.03, 0.02, 0.012), (0.8, 0.12, 0.08), 10e-9, 27e-9, 140e-6)
+    p = dynamics_record(tmp_path / "fast.csv", fast, 0, seed=2)
+    with pytest.raises(IdentificationError, match=r"2 resonance peak\(s\) in the excited band .* 3 modes asked"):
+        identify([read_record(p)], load_actuator())
+    two = identify([read_record(p)], load_actuator(), n_modes=2)  # what the band shows can be fitted
+    assert abs(two.actuator.actuators[0].fundamental_hz / 5000.0 - 1) < 0.03
+    assert "no hysteresis record" in two.notes[0]
+
+
+def test_a_saturated_record_is_refused_naming_the_limit(tmp_path):
+    p = dynamics_record(tmp_path / "ok.csv", HIDDEN_ONE, 0, seed=3)
+    r = read_record(p)
+    top = np.quantile(r.z_m, 0.9)
+    clipped = write_record(tmp_path / "clipped.csv", "dynamics", "stage 1", r.time_s, r.u_v, np.minimum(r.z_m, top))
+    read_record(p)  # the record as measured passes: its quantised extremes are not a pile-up
+    with pytest.raises(
+        IdentificationError, match=r"z_m sits at .* times as often as at the next level .* saturated record"
+    ):
+        read_record(clipped)
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("time_s,u_v,z_m\n0,1,2\n", "'# format: afm-record-csv/1' expected"),
+        ("# format: afm-record-csv/1\n# experiment: chirp\ntime_s,u_v,z_m\n", "must be dynamics or hysteresis"),
+        ("# format: afm-record-csv/1\n# experiment: dynamics\ntime_s,volts,z_m\n", "columns must be time_s, u_v"),
+        ("# format: afm-record-csv/1\n# experiment: dynamics\ntime_s,u_v,z_m\n0,1,x\n", "line 4: three numbers"),
+        ("# format: afm-record-csv/1\n# experiment: dynamics\ntime_s,u_v,z_m\n0,1,2\n", "at least 200 are needed"),
+    ],
+)
+def test_bad_record_files_exit_2_naming_the_problem(tmp_path, text, message):
+    p = tmp_path / "bad.csv"
+    p.write_text(text)
+    r = subprocess.run(
+        [sys.executable, "-m", "afm.cli", "identify", "--from", str(p), "--out", str(tmp_path / "o.json")],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert r.returncode == 2 and message in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert not (tmp_path / "o.json").exists()
+
+
+def test_uneven_sampling_and_missing_files_are_refused(tmp_path):
+    t = np.arange(300) * 1e-3
+    t[150:] += 0.5e-3  # a logger that lost half a sample
+    p = write_record(tmp_path / "jitter.csv", "hysteresis", "A", t, np.linspace(0, 30, 300), np.linspace(0, 3e-7, 300))
+    with pytest.raises(IdentificationError, match="one sampling period"):
+        read_record(p)
+    with pytest.raises(IdentificationError, match="does not exist"):
+        read_records([tmp_path / "nope.csv"])

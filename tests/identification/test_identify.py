@@ -7,6 +7,7 @@ gain range within 5 %, delay within 20 us, damping within 30 %.
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 
@@ -141,14 +142,21 @@ def test_a_saturated_record_is_refused_naming_the_limit(tmp_path):
         ("# format: afm-record-csv/1\n# experiment: dynamics\ntime_s,u_v,z_m\n0,1,2\n", "at least 200 are needed"),
     ],
 )
-def test_bad_record_files_exit_2_naming_the_problem(tmp_path, text, message):
+def test_bad_record_files_are_refused_naming_the_problem(tmp_path, text, message):
     p = tmp_path / "bad.csv"
     p.write_text(text)
+    with pytest.raises(IdentificationError, match=re.escape(message)):
+        read_record(p)
+
+
+def test_the_cli_exits_2_on_a_bad_record_with_the_message_and_writes_nothing(tmp_path):
+    p = tmp_path / "bad.csv"
+    p.write_text("# format: afm-record-csv/1\n# experiment: dynamics\ntime_s,u_v,z_m\n0,1,x\n")
     r = subprocess.run(
         [sys.executable, "-m", "afm.cli", "identify", "--from", str(p), "--out", str(tmp_path / "o.json")],
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
-    assert r.returncode == 2 and message in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert r.returncode == 2 and "line 4: three numbers" in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert not (tmp_path / "o.json").exists()
 
 

@@ -160,6 +160,18 @@ def test_the_cli_exits_2_on_a_bad_record_with_the_message_and_writes_nothing(tmp
     assert not (tmp_path / "o.json").exists()
 
 
+def test_blank_lines_are_skipped_and_a_non_finite_value_is_named_by_its_line(tmp_path):
+    rows = [f"{k * 1e-3},{k * 0.1},{k * 1e-9}" for k in range(300)]
+    rows[100] = "0.1,10.0,nan"
+    p = tmp_path / "nan.csv"
+    p.write_text("# format: afm-record-csv/1\n# experiment: hysteresis\ntime_s,u_v,z_m\n\n" + "\n".join(rows) + "\n\n")
+    with pytest.raises(IdentificationError, match="line 105: a value is not a finite number"):
+        read_record(p)
+    rows[100] = "0.1,10.0,1e-07"
+    p.write_text("# format: afm-record-csv/1\n# experiment: hysteresis\ntime_s,u_v,z_m\n\n" + "\n".join(rows) + "\n\n")
+    assert len(read_record(p)) == 300
+
+
 def test_uneven_sampling_and_missing_files_are_refused(tmp_path):
     t = np.arange(300) * 1e-3
     t[150:] += 0.5e-3  # a logger that lost half a sample

@@ -120,24 +120,25 @@ def read_record(path: str | Path) -> Record:
     if experiment not in ("dynamics", "hysteresis"):
         raise IdentificationError(f"record {p}: '# experiment:' must be dynamics or hysteresis, got {experiment!r}")
     stage = meta.get("stage") or "stage 1"
-    rows = list(csv.reader(lines[body_start:]))
-    header = [h.strip() for h in rows[0]] if rows else []
+    # (line number, fields) of every line that is not blank: a trailing empty line is not a sample
+    rows = [(body_start + k + 1, r) for k, r in enumerate(csv.reader(lines[body_start:])) if any(f.strip() for f in r)]
+    header = [h.strip() for h in rows[0][1]] if rows else []
     if sorted(header) != sorted(COLUMNS):
         raise IdentificationError(f"record {p}: columns must be {', '.join(COLUMNS)}, got {', '.join(header)}")
     order = [header.index(c) for c in COLUMNS]
     data = np.empty((len(rows) - 1, 3))
-    for k, row in enumerate(rows[1:]):
+    for k, (line_no, row) in enumerate(rows[1:]):
         try:
             data[k] = [float(row[j]) for j in order]
         except (ValueError, IndexError):
             raise IdentificationError(
-                f"record {p}, line {body_start + k + 2}: three numbers expected, got {','.join(row)!r}"
+                f"record {p}, line {line_no}: three numbers expected, got {','.join(row)!r}"
             ) from None
     if data.shape[0] < MIN_SAMPLES:
         raise IdentificationError(f"record {p} has {data.shape[0]} samples; at least {MIN_SAMPLES} are needed")
     if not np.isfinite(data).all():
         bad = int(np.argmax(~np.isfinite(data).all(axis=1)))
-        raise IdentificationError(f"record {p}, line {body_start + bad + 2}: a value is not a finite number")
+        raise IdentificationError(f"record {p}, line {rows[bad + 1][0]}: a value is not a finite number")
     t, u, z = data.T
     dt = np.diff(t)
     period = (t[-1] - t[0]) / (t.size - 1)

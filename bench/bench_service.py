@@ -147,6 +147,10 @@ def telemetry(url: str, k: int, seconds: float = 10.0, rate_hz: float = 1000.0, 
     return out
 
 
+#: the telemetry clients the scaling rows connect (the cap raised out of the way)
+SCALING_CLIENTS = (1, 10, 16, 32, 50, 200)
+
+
 def scaling(clients: tuple[int, ...], seconds: float, encoding: str = "json") -> list[dict]:
     """Telemetry to k clients at 1 kHz with the cap out of the way: age of the oldest sample, loop misses."""
     rows = []
@@ -202,7 +206,7 @@ def main(quick: bool = False) -> dict:
             synth = misses_during_synthesis(b, 20.0 if quick else 60.0)
         finally:
             b.stop()
-    grow = [row for enc in ("json", "binary") for row in scaling((1, 10, 16, 32, 50), 4.0 if quick else 8.0, enc)]
+    grow = [row for enc in ("json", "binary") for row in scaling(SCALING_CLIENTS, 4.0 if quick else 8.0, enc)]
     res = {"backend_idle_rss_mb": idle_rss, "telemetry": tele, "synthesis": synth, "telemetry_scaling": grow}
     write("service", res)
     return res
@@ -212,6 +216,6 @@ if __name__ == "__main__":
     if sys.argv[1:2] == ["--serve"]:
         _serve(Path(sys.argv[2]), int(sys.argv[3]))
     elif sys.argv[1:2] == ["--scaling"]:
-        print(json.dumps([r for enc in ("json", "binary") for r in scaling((1, 10, 16, 32, 50), 8.0, enc)], indent=1))
+        print(json.dumps([r for enc in ("json", "binary") for r in scaling(SCALING_CLIENTS, 8.0, enc)], indent=1))
     else:
         print(json.dumps(main(quick="--quick" in sys.argv), indent=1))

@@ -103,6 +103,18 @@ def test_the_cli_writes_a_model_the_product_loads_and_the_evidence(identified, t
 HIDDEN_ONE = HIDDEN["three stages, 2.6-3.6 kHz"]
 
 
+def test_a_measured_voltage_with_noise_still_gives_the_gain_range(tmp_path):
+    # a voltage read back by an ADC (20 mV rms) rather than the command: its wiggles are not reversals
+    records = [
+        read_record(hysteresis_record(tmp_path / f"h{i}.csv", HIDDEN_ONE, i, seed=40 + i, u_noise_v=0.02))
+        for i in range(2)
+    ]
+    records.append(read_record(dynamics_record(tmp_path / "d.csv", HIDDEN_ONE, 0, seed=50)))
+    a = identify(records, load_actuator()).actuator
+    assert abs(a.static_gain_m_per_v.min / HIDDEN_ONE.slope_min_m_per_v - 1) < 0.05
+    assert abs(a.static_gain_m_per_v.max / HIDDEN_ONE.slope_max_m_per_v - 1) < 0.05
+
+
 def test_a_record_without_enough_excitation_is_refused_not_fitted(tmp_path):
     p = dynamics_record(tmp_path / "weak.csv", HIDDEN_ONE, 0, seed=1, rms_v=0.002)  # under the encoder's step
     with pytest.raises(IdentificationError, match="too little excitation or too much noise"):

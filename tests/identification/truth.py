@@ -80,8 +80,10 @@ def dynamics_record(
     return write_record(path, "dynamics", f"stage {stage + 1}", t, u, z)
 
 
-def hysteresis_record(path: Path, hidden: HiddenActuator, stage: int, *, seed: int, fs_hz: float = 2000.0) -> Path:
-    """Quasi-static triangles at 10 V/s: 0 -> 60 -> 0 V, then 20 <-> 45 V twice."""
+def hysteresis_record(
+    path: Path, hidden: HiddenActuator, stage: int, *, seed: int, fs_hz: float = 2000.0, u_noise_v: float = 0.0
+) -> Path:
+    """Quasi-static triangles at 10 V/s: 0 -> 60 -> 0 V, then 20 <-> 45 V twice (``u_noise_v``: a measured voltage)."""
     rng = np.random.default_rng(seed)
     rate = 10.0 / fs_hz
     legs = [(0.0, 60.0), (60.0, 0.0), (0.0, 20.0), (20.0, 45.0), (45.0, 20.0), (20.0, 45.0), (45.0, 20.0)]
@@ -89,4 +91,5 @@ def hysteresis_record(path: Path, hidden: HiddenActuator, stage: int, *, seed: i
     h = prandtl_ishlinskii(hidden.slope_min_m_per_v, hidden.slope_max_m_per_v, 8, 10.0)
     z = static_curve(h, u)
     z = np.round((z + rng.normal(0, NOISE_M, u.size)) / ENCODER_M) * ENCODER_M
+    u = u + rng.normal(0, u_noise_v, u.size) if u_noise_v else u
     return write_record(path, "hysteresis", f"stage {stage + 1}", np.arange(u.size) / fs_hz, u, z)

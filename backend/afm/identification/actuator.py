@@ -82,8 +82,8 @@ def identify(records: list[Record], base: ActuatorFile, *, n_modes: int = 3, nam
     Raises
     ------
     IdentificationError
-        No dynamics record, a record that cannot be fitted (the message says
-        which and why), or stages whose fits disagree on the number of modes.
+        No dynamics record, or a record that cannot be fitted (the message
+        says which and why).
     """
     dyn = [fit_dynamics(r, n_modes) for r in records if r.experiment == "dynamics"]
     hys = [fit_hysteresis(r) for r in records if r.experiment == "hysteresis"]

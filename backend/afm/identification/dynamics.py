@@ -123,15 +123,15 @@ def _solve_c(basis: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return c, a_ri @ c - b_ri
 
 
-def _peaks(fr: FrequencyResponse, n_modes: int) -> np.ndarray:
+def _peaks(fr: FrequencyResponse, n_modes: int, path: str) -> np.ndarray:
     """Starting frequencies: the ``n_modes`` most prominent resonance peaks of |H|, in increasing order."""
     mag = np.log(np.abs(fr.response_m_per_v))
     idx, props = signal.find_peaks(mag, prominence=0.1)
     if idx.size < n_modes:
         raise IdentificationError(
-            f"{idx.size} resonance peak(s) in the excited band {fr.band_hz[0]:.0f}-{fr.band_hz[1]:.0f} Hz, "
-            f"{n_modes} modes asked: a mode outside the band cannot be identified (excite higher, or fit fewer "
-            "modes with --modes)"
+            f"record {path}: {idx.size} resonance peak(s) in the excited band "
+            f"{fr.band_hz[0]:.0f}-{fr.band_hz[1]:.0f} Hz, {n_modes} modes asked: a mode outside the band cannot be "
+            "identified (excite higher, or fit fewer modes with --modes)"
         )
     best = idx[np.argsort(props["prominences"])[::-1][:n_modes]]
     return np.sort(fr.frequency_hz[best])
@@ -153,7 +153,7 @@ def fit_dynamics(rec: Record, n_modes: int = 3) -> DynamicsFit:
     w = 2 * np.pi * fr.frequency_hz
     h = fr.response_m_per_v
     dt = rec.dt_s
-    wn0 = 2 * np.pi * _peaks(fr, n_modes)
+    wn0 = 2 * np.pi * _peaks(fr, n_modes, rec.path)
     zeta0 = np.full(n_modes, 0.02)
     # the delay first, on the starting modes: the cost is periodic in it, a local search alone would stay in a
     # wrong period

@@ -47,18 +47,24 @@ class HysteresisFit:
     u_range_v: tuple[float, float]
 
 
-def _runs(u: np.ndarray) -> list[slice]:
-    """Monotonic stretches of ``u`` (reversals split them; flat holds belong to neither side)."""
-    du = np.sign(np.diff(u))
-    out, start, sense = [], 0, 0
-    for k, s in enumerate(du):
-        if s == 0:
-            continue
-        if sense == 0:
-            sense = s
-        elif s != sense:
-            out.append(slice(start, k + 1))
-            start, sense = k, s
+def _runs(u: np.ndarray, deadband_v: float) -> list[slice]:
+    """Stretches of ``u`` between reversals, a reversal being a turn back by more than ``deadband_v``.
+
+    The deadband keeps a measured voltage's noise from splitting a sweep into
+    thousands of runs; each run starts at the extreme where the voltage turned.
+    """
+    out: list[slice] = []
+    start = ext = 0
+    sense = 0
+    for k in range(1, u.size):
+        if sense == 0:  # no direction yet: wait for a move beyond the deadband
+            if abs(u[k] - u[start]) > deadband_v:
+                sense, ext = (1 if u[k] > u[start] else -1), k
+        elif (u[k] - u[ext]) * sense > 0:
+            ext = k  # further in the run's direction
+        elif (u[ext] - u[k]) * sense > deadband_v:  # turned back: the run ends at its extreme
+            out.append(slice(start, ext + 1))
+            start, ext, sense = ext, k, -sense
     out.append(slice(start, u.size))
     return out
 
@@ -74,7 +80,7 @@ def fit_hysteresis(rec: Record, window_v: float = WINDOW_V) -> HysteresisFit:
     if rec.experiment != "hysteresis":
         raise IdentificationError(f"record {rec.path} is a {rec.experiment} record, not a hysteresis one")
     slopes, centres, firsts, lasts = [], [], [], []
-    for run in _runs(rec.u_v):
+    for run in _runs(rec.u_v, window_v / 4):
         u, z = rec.u_v[run], rec.z_m[run]
         if np.ptp(u) < window_v:
             continue

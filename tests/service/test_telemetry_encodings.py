@@ -16,17 +16,29 @@ from tests.service.conftest import serve_cli
 
 pytestmark = pytest.mark.slow
 
-#: samples each client collects (2 s of telemetry at the rate asked)
+#: samples both clients must have in common (2 s of telemetry at the rate asked)
 WANTED = 2000
 
 
-async def _collect(url: str) -> tuple[dict, dict[int, list[float]], list]:
-    """The hello, every sample by its loop index, and the non-sample messages of one client."""
+async def _collect(url: str, firsts: dict[str, int], clients: int) -> tuple[dict, dict[int, list[float]], list]:
+    """The hello, every sample by its loop index, and the non-sample messages of one client.
+
+    It reads until it holds ``WANTED`` samples from the point where the last of
+    the ``clients`` (their first samples in ``firsts``) started: however late
+    one connects on a loaded machine, they end up with that many in common.
+    """
     samples: dict[int, list[float]] = {}
     other = []
+
+    def enough() -> bool:
+        if len(firsts) < clients:
+            return False
+        start = max(firsts.values())
+        return sum(i >= start for i in samples) >= WANTED
+
     async with websockets.connect(url, compression=None, max_size=2**24) as ws:
         hello = json.loads(await ws.recv())
-        while len(samples) < WANTED:
+        while not enough():
             data = await asyncio.wait_for(ws.recv(), 30)
             if isinstance(data, bytes):
                 header, body = split_binary_frame(data)
@@ -42,6 +54,8 @@ async def _collect(url: str) -> tuple[dict, dict[int, list[float]], list]:
                     samples[f.first_sample + dec * k] = [float(getattr(f, c)[k]) for c in TELEMETRY_COLUMNS]
             else:
                 other.append(msg)
+            if samples:
+                firsts.setdefault(url, min(samples))
     return hello, samples, other
 
 
@@ -55,7 +69,8 @@ def test_json_and_binary_clients_read_the_same_samples_from_the_live_loop(servic
     base = service.url.replace("http", "ws", 1) + "/ws/telemetry?rate_hz=1000"
 
     async def both():
-        return await asyncio.gather(_collect(base), _collect(base + "&encoding=binary"))
+        firsts: dict[str, int] = {}
+        return await asyncio.gather(_collect(base, firsts, 2), _collect(base + "&encoding=binary", firsts, 2))
 
     (hello_t, text, other_t), (hello_b, binary, other_b) = run_in_own_loop(both())
     assert TelemetryHello.model_validate(hello_t).encoding == "json"

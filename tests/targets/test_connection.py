@@ -128,8 +128,10 @@ def test_send_delivers_whole_frames_and_a_failed_send_closes_with_the_reason(pai
     assert conn.send({"type": "ping", "id": 7, "t": 1.5})
     assert conn.send(lambda: {"type": "ping", "id": 8, "t": 2.5})  # built when sent
     assert conn.send({"type": "ping", "bad": object()})  # this side's bug: logged, the link kept
-    got = FrameDecoder().feed(theirs.recv(1 << 16))
-    assert [decode(p)["id"] for p in got] == [7, 8]
+    decoder, got = FrameDecoder(), []
+    while len(got) < 2:  # the two frames, however the socket hands them over
+        got += decoder.feed(theirs.recv(1 << 16))
+    assert [decode(p)["id"] for p in got] == [7, 8] and decoder.pending == 0
     theirs.close()
     mine.shutdown(socket.SHUT_WR)
     assert not conn.send({"type": "ping", "id": 9, "t": 0.0})

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from afm.errors import AFMError
 
@@ -20,6 +21,16 @@ class _Parser(argparse.ArgumentParser):
         self.print_usage(sys.stderr)
         print(f"afm: error: {message}", file=sys.stderr)
         raise SystemExit(EXIT_BAD_INPUT)
+
+
+def check_output_file(path: Path | None) -> None:
+    """Refuse an output file whose folder does not exist (before any work is done), or that is a folder."""
+    if path is None:
+        return
+    if not path.parent.exists():
+        raise AFMError(f"output folder {path.parent} does not exist")
+    if path.is_dir():
+        raise AFMError(f"--out {path} is a folder; give the file to write")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -6,6 +6,7 @@ import json
 import time
 from pathlib import Path
 
+from afm.cli import check_output_file
 from afm.cli.progress import ProgressPrinter
 from afm.errors import AFMError
 
@@ -31,16 +32,11 @@ def register(sub) -> None:
     a.set_defaults(run=run_analyze_cmd)
 
 
-def _check_out(path: Path | None) -> None:
-    if path is not None and not path.parent.exists():
-        raise AFMError(f"output folder {path.parent} does not exist")
-
-
 def run_design_cmd(args) -> int:
     from afm.design import load_preset, load_spec, run_design, save_design
     from afm.design.report import write_report
 
-    _check_out(args.out)
+    check_output_file(args.out)
     spec = load_preset(args.preset) if args.preset else load_spec(args.spec)
     t0 = time.perf_counter()
     doc = run_design(spec, progress=ProgressPrinter(args.quiet))
@@ -67,7 +63,7 @@ def run_analyze_cmd(args) -> int:
         raise AFMError(f"--montecarlo must be between 1 and 1000000, got {args.montecarlo}")
     if not (0 <= args.widen <= 10):
         raise AFMError(f"--widen must be between 0 and 10, got {args.widen}")
-    _check_out(args.out)
+    check_output_file(args.out)
     doc = load_design(args.design)
     mc = monte_carlo(doc, args.montecarlo, args.seed, args.widen)
     args.out.write_text(json.dumps(mc, allow_nan=False))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from afm.cli import check_output_file
 from afm.errors import AFMError
 
 
@@ -31,8 +32,7 @@ def run_identify(args) -> int:
 
     if not 1 <= args.modes <= 10:
         raise AFMError(f"--modes must be between 1 and 10, got {args.modes}")
-    if not args.out.parent.is_dir():
-        raise AFMError(f"the folder of --out {args.out} does not exist")
+    check_output_file(args.out)
     base = load_actuator(args.base)
     result = identify(read_records(args.records), base, n_modes=args.modes, name=args.name)
     a = result.actuator

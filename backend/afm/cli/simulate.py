@@ -30,6 +30,7 @@ import sys
 import time
 from pathlib import Path
 
+from afm.cli import check_output_file
 from afm.cli.progress import ProgressPrinter
 from afm.errors import AFMError
 
@@ -252,11 +253,7 @@ def run_sweep_cmd(args) -> int:
         if args.out is None:
             raise AFMError("--out is required (or --paper-fig19 with --report DIR)")
         reqs = [_sweep_request(args.omega, args.amplitude, args.range_m, args.cycles, args.center)]
-    if args.out is not None:
-        if not args.out.parent.exists():
-            raise AFMError(f"output folder {args.out.parent} does not exist")
-        if args.out.is_dir():
-            raise AFMError(f"--out {args.out} is a folder; give the CSV file to write")
+    check_output_file(args.out)
     if args.report is not None and args.report.exists() and not args.report.is_dir():
         raise AFMError(f"--report {args.report} exists and is not a folder")
     design = load_design(args.design)

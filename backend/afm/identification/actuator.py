@@ -108,8 +108,6 @@ def identify(records: list[Record], base: ActuatorFile, *, n_modes: int = 3, nam
             "no hysteresis record: the static-gain range is the small-signal gains of the dynamics records, "
             "narrower than the large-signal range a robust design must cover; measure quasi-static sweeps"
         )
-    if g_max <= g_min:
-        g_max = g_min * (1 + 1e-6)
     d_min = max(min(d.delay_s - d.delay_ci_s for d in dyn), 1e-7)
     d_max = max(d.delay_s + d.delay_ci_s for d in dyn)
     stiffest = max(range(len(stages)), key=lambda i: fundamentals[stages[i]])
@@ -130,7 +128,12 @@ def identify(records: list[Record], base: ActuatorFile, *, n_modes: int = 3, nam
             }
             for i in range(n_modes)
         ],
-        "static_gain_m_per_v": {"min": g_min, "max": g_max, "count": base.static_gain_m_per_v.count},
+        # one small-signal record gives one gain: a grid of one value, not a made-up range
+        "static_gain_m_per_v": {
+            "min": g_min,
+            "max": g_max,
+            "count": base.static_gain_m_per_v.count if g_max > g_min else 1,
+        },
         "delay_s": {"min": d_min, "max": d_max, "count": base.delay_s.count},
         "nominal": {"actuator": stiffest + 1, "static_gain_m_per_v": g_min, "delay_s": d_max},
         "limits": base.limits.model_dump(),

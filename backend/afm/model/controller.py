@@ -9,11 +9,14 @@ every analysis and simulation consumes one, so it lives below them all.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
-import control
 import numpy as np
 
 from afm.model.plant import PlantModel
+
+if TYPE_CHECKING:  # python-control is imported where its objects are made: with it come scipy.signal and
+    import control  # matplotlib (1.5 s), which a process that only simulates or serves never needs
 
 
 @dataclass(frozen=True)
@@ -45,10 +48,14 @@ class Controller:
 
     def ss(self) -> control.StateSpace:
         """Two-input (y, r), one-output (u) python-control system."""
+        import control
+
         return control.ss(self.Ac, np.hstack([self.Bcy, self.Bcr]), self.Cc, np.hstack([self.Dcy, self.Dcr]))
 
     def feedback_ss(self) -> control.StateSpace:
         """Transfer from y to u (r = 0): the controller seen by the loop."""
+        import control
+
         return control.ss(self.Ac, self.Bcy, self.Cc, self.Dcy)
 
 
@@ -62,4 +69,6 @@ def closed_loop(model: PlantModel, ctl: Controller) -> control.StateSpace:
     Bcl = np.vstack([B @ ctl.Dcr, ctl.Bcr])
     Ccl = np.vstack([np.hstack([C, np.zeros((1, ctl.order))]), np.hstack([ctl.Dcy @ C, ctl.Cc])])
     Dcl = np.vstack([[0.0], ctl.Dcr[0]])
+    import control
+
     return control.ss(Acl, Bcl, Ccl, Dcl)

@@ -18,11 +18,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import TYPE_CHECKING
 
-import control
 import numpy as np
 
 from afm.model.actuator import ActuatorFile
+
+if TYPE_CHECKING:  # python-control is imported where its objects are made: with it come scipy.signal and
+    import control  # matplotlib (1.5 s), which a process that only simulates or serves never needs
 
 
 @dataclass(frozen=True)
@@ -44,6 +47,8 @@ class PlantModel:
 
     def ss(self) -> control.StateSpace:
         """The model as a python-control state-space system (input V, output m)."""
+        import control
+
         return control.ss(self.A, self.B, self.C, np.zeros((1, 1)))
 
     def label(self) -> str:

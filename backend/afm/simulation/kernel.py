@@ -285,12 +285,13 @@ def run(
     y_filt_a = dt / Y_FILT_TAU_S
     rows = 0
     done = 0
+    rec_phase = ist[K] % dec  # a row is recorded at every sample k with k % dec == 0 (counted, not divided)
     for s in range(n):
         k = ist[K]
         t = k * dt
         fs[T] = t
         flags = 0
-        if k % 64 == 0:  # slow, bounded drifts (amplitude, angular frequency): gap, Delta-f, gain
+        if (k & 63) == 0:  # slow, bounded drifts (amplitude, angular frequency): gap, Delta-f, gain
             fs[GAP_DRIFT] = drift[0] * np.sin(drift[1] * t)
             fs[DF_DRIFT] = drift[2] * np.sin(drift[3] * t)
             fs[AGING] = 1.0 + drift[4] * np.sin(drift[5] * t)
@@ -337,10 +338,16 @@ def run(
                 back = delay_samples
                 i0 = int(back)
                 f = back - i0
-                a = ring[(ist[RING_I] - i0) % L]
-                b = ring[(ist[RING_I] - i0 - 1) % L]
+                # ring indices wrapped by a comparison, not a modulo (an integer division: tens of cycles);
+                # the ring is longer than the delay, so one wrap is enough
+                ia = ist[RING_I] - i0
+                if ia < 0:
+                    ia += L
+                ib = ia - 1 if ia > 0 else L - 1
+                a = ring[ia]
+                b = ring[ib]
                 zm = a + f * (b - a)
-                ist[RING_I] = (ist[RING_I] + 1) % L
+                ist[RING_I] = ist[RING_I] + 1 if ist[RING_I] + 1 < L else 0
             else:
                 zm = 0.0
                 for i in range(n_plant):
@@ -796,7 +803,7 @@ def run(
         if ist[RETRACT] == 1:
             flags |= F_RETRACT
         flags |= ist[FLAGS]
-        if k % dec == 0 and rows < rec.shape[0]:
+        if rec_phase == 0 and rows < rec.shape[0]:
             rec[rows, C_T] = t
             rec[rows, C_REF] = r
             rec[rows, C_Z] = fs[Y_HELD]
@@ -810,6 +817,7 @@ def run(
             rec[rows, C_COARSE] = fs[COARSE]
             rows += 1
         ist[K] = k + 1
+        rec_phase = rec_phase + 1 if rec_phase + 1 < dec else 0
         reported = ist[MEASURED] == 2
         ist[MEASURED] = 0
         done += 1

@@ -12,8 +12,8 @@ i.e. in the product's convention ``Bcy = -Bk``, ``Bcr = Bk``,
 from __future__ import annotations
 
 import warnings
+from typing import TYPE_CHECKING
 
-import control
 import numpy as np
 
 from afm.errors import SynthesisError
@@ -21,11 +21,16 @@ from afm.model.controller import Controller
 from afm.model.plant import PlantModel
 from afm_shared.schemas import HinfSpec
 
+if TYPE_CHECKING:  # python-control is imported where its objects are made: with it come scipy.signal and
+    import control  # matplotlib (1.5 s), which a process that only simulates or serves never needs
+
 _UM = 1e6  # metres -> micrometres
 
 
 def hinf_weights(spec: HinfSpec) -> tuple[control.TransferFunction, ...]:
     """``W1`` on S, ``W2`` on KS, ``W3`` on T, in the micrometre scaling."""
+    import control
+
     wb, M, A = spec.bandwidth_rad_s, spec.sensitivity_peak, spec.low_frequency_error
     w1 = control.tf([1.0 / M, wb], [1.0, wb * A])
     w2 = control.tf([_UM / spec.max_control_gain_v_per_m], [1.0])
@@ -51,6 +56,8 @@ def hinf_controller(nominal: PlantModel, spec: HinfSpec) -> tuple[Controller, fl
     """
     # Same transfer function in micrometres per volt; the factor goes into B,
     # whose entries (~1e-8) are the badly scaled ones.
+    import control
+
     G = control.ss(nominal.A, nominal.B * _UM, nominal.C, np.zeros((1, 1)))
     w1, w2, w3 = hinf_weights(spec)
     try:

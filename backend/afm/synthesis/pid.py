@@ -32,8 +32,8 @@ and runs off it.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
-import control
 import numpy as np
 
 from afm.analysis.closed_loop import ClosedLoopStack
@@ -41,6 +41,9 @@ from afm.analysis.step import step_analysis
 from afm.errors import SpecError
 from afm.model.controller import Controller, closed_loop
 from afm.model.plant import PlantModel
+
+if TYPE_CHECKING:  # python-control is imported where its objects are made: with it come scipy.signal and
+    import control  # matplotlib (1.5 s), which a process that only simulates or serves never needs
 
 #: retune when the local slope at a new setpoint differs from the tuned one by more than this fraction
 #: (10 % of loop gain moves the crossover, hence the response time, by 10 % and the phase margin by < 1 deg)
@@ -64,6 +67,8 @@ class ForcePID:
     response_time_s: float
 
     def tf(self) -> control.TransferFunction:
+        import control
+
         s = control.tf("s")
         return self.kp_m_per_hz + self.ki_m_per_hz_s / s + self.kd_m_s_per_hz * s / (1 + self.derivative_filter_s * s)
 
@@ -98,6 +103,8 @@ def measurement_lag(pll_time_constant_s: float) -> control.TransferFunction:
     """The Delta-f measurement, ``1 / (tau s + 1)`` (1 when ``tau = 0``)."""
     if not np.isfinite(pll_time_constant_s) or pll_time_constant_s < 0:
         raise SpecError(f"the PLL time constant must be finite and >= 0, got {pll_time_constant_s} s")
+    import control
+
     return control.tf([1.0], [pll_time_constant_s, 1.0]) if pll_time_constant_s > 0 else control.tf([1.0], [1.0])
 
 
@@ -161,6 +168,8 @@ def tune_force_pid(
     ki = sign * mag * np.cos(phi) * wc
     pid = ForcePID(float(kp), float(ki), 0.0, 1e-3, float(slope_hz_per_m), 0.0, wc, 0.0)
     loop = pid.tf() * slope_hz_per_m * T2 * P
+    import control
+
     pm = control.margin(loop)[1]
     cl = control.ss(control.feedback(loop, 1))
     # the response time with the product's exact step kernel (python-control's step_response loops in Python)

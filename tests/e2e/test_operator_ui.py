@@ -101,6 +101,8 @@ def test_selector_moves_to_force_control_and_back(safe_stack: Stack, browser):
 
     # the setpoint is applied only on the button, and read back from the backend
     ui.type_number("Setpoint (Hz)", -0.3)
+    # the UI server has the typed value (it travels from the browser on its own, throttled: a click may overtake it)
+    expect(ui.hook("setpoint-typed")).to_have_attribute("data-hz", "-0.3", timeout=15_000)
     assert safe_stack.loop()["force_setpoint_hz"] != pytest.approx(-0.3)
     ui.click("Apply setpoint")
     expect(ui.hook("setpoint")).to_have_attribute("data-hz", "-0.3")

@@ -215,10 +215,20 @@ class SetpointControl:
         self._number = gui.add_number(
             "Setpoint (Hz)", -0.3, min=lo, max=hi, step=0.01, hint="Delta-f held by force control (negative)"
         )
+        # what "Apply setpoint" will send, as this server holds it (a typed value travels on its own, throttled)
+        self._typed = gui.add_html("")
+        self._number.on_update(lambda _: self._show_typed())
+        self._show_typed()
         self._apply = gui.add_button("Apply setpoint", icon=viser.Icon.CHECK)
         self._readback = gui.add_html("")
         self._initialised = False
         self._apply.on_click(lambda _: self._submit())
+
+    def _show_typed(self) -> None:
+        v = float(self._number.value)
+        self._typed.content = (
+            f'<div data-testid="setpoint-typed" data-hz="{v:.6g}" style="font-size:0.85em">Apply sends {d.hz(v)}</div>'
+        )
 
     def _submit(self) -> None:
         value = float(self._number.value)
@@ -242,6 +252,7 @@ class SetpointControl:
         if not self._initialised:  # start from the loop's value; afterwards never overwrite the operator's typing
             self._number.value = st.force_setpoint_hz
             self._initialised = True
+            self._show_typed()
         self._readback.content = (
             f'<div style="font-size:0.85em">Loop setpoint: <b data-testid="setpoint" '
             f'data-hz="{st.force_setpoint_hz:.6g}">{d.hz(st.force_setpoint_hz)}</b> '

@@ -148,6 +148,12 @@ class SweepsPanel:
         self._omega = gui.add_number("omega (rad/s)", 0.5, min=0.01, max=100.0, step=0.1, hint="angular frequency")
         self._amplitude = gui.add_number("Amplitude (nm)", 50.0, min=1.0, max=1500.0, step=1.0)
         self._cycles = gui.add_number("Cycles", 2, min=1, max=50, step=1)
+        # what "Start sweep" will send, as this server holds it: a typed value travels from the browser on its own
+        # (a throttled sender), so the operator, and a test, sees it arrived before starting
+        self._request = gui.add_html("")
+        for number in (self._omega, self._amplitude, self._cycles):
+            number.on_update(lambda _: self._show_request())
+        self._show_request()
         self._start = gui.add_button("Start sweep", icon=viser.Icon.WAVE_SINE)
         self._start.on_click(lambda _: self._submit())
         self._recorded = gui.add_dropdown("Recorded", (NO_SWEEPS,), hint="sweeps stored by the backend, newest first")
@@ -164,6 +170,14 @@ class SweepsPanel:
         self._finished: str | None = None  # a sweep that ended: its stored curve replaces the live one
 
     # --- starting a sweep ---
+    def _show_request(self) -> None:
+        omega, amp, cycles = float(self._omega.value), float(self._amplitude.value), float(self._cycles.value)
+        self._request.content = (
+            f'<div data-testid="sweep-request" data-omega-rad-s="{omega:g}" data-amplitude-nm="{amp:g}" '
+            f'data-cycles="{cycles:g}" style="font-size:0.85em">Start sends: {omega:g} rad/s, {amp:g} nm, '
+            f"{cycles:g} cycles</div>"
+        )
+
     def _submit(self) -> None:
         try:
             req = SweepRequest(

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+import afm.blas_threads  # noqa: F401  (first: one BLAS thread per process, as the product runs)
 from afm.design import load_design
 from afm.model import load_actuator, model_grid, nominal_model
 

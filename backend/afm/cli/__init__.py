@@ -11,6 +11,7 @@ import argparse
 import sys
 from pathlib import Path
 
+import afm.blas_threads  # noqa: F401  (first: before anything imports numpy)
 from afm.errors import AFMError
 
 EXIT_OK, EXIT_SPECS_UNMET, EXIT_BAD_INPUT = 0, 1, 2

@@ -38,12 +38,19 @@ def _as_pole(p: complex) -> complex:
     return complex(p.real, abs(p.imag))
 
 
-def _near_any(p: complex, others: np.ndarray) -> bool:
-    """Whether ``p`` (or its conjugate) equals one of ``others`` to the pole tolerance."""
-    if others.size == 0:
-        return False
-    tol = _POLE_TOL * np.maximum(np.maximum(1.0, abs(p)), np.abs(others))
-    return bool(np.any(np.abs(others - p) <= tol) or np.any(np.abs(others - p.conjugate()) <= tol))
+def _near_any(p: complex, others: Sequence[complex]) -> bool:
+    """Whether ``p`` (or its conjugate) equals one of ``others`` to the pole tolerance.
+
+    A loop over Python numbers: ``others`` is a handful of poles, and a design's search asks some 70 000
+    times (with numpy's per-call overhead this check was a tenth of a design's time).
+    """
+    scale, pc = max(1.0, abs(p)), p.conjugate()
+    for o in others:
+        o = complex(o)
+        tol = _POLE_TOL * max(scale, abs(o))
+        if abs(o - p) <= tol or abs(o - pc) <= tol:
+            return True
+    return False
 
 
 def _block_diag(blocks: Sequence[np.ndarray]) -> np.ndarray:
@@ -102,10 +109,10 @@ def modal_observer(model: PlantModel, poles: Sequence[complex]) -> ObserverBlock
         A pole in the closed right half plane, a repeated pole, or a pole
         equal to a plant pole (the inverse would not exist).
     """
-    plant_poles = model.poles()
+    plant_poles = model.poles().tolist()
     ps = [_as_pole(p) for p in poles]
     for i, p in enumerate(ps):
-        if _near_any(p, np.array(ps[i + 1 :])):
+        if _near_any(p, ps[i + 1 :]):
             raise SpecError(f"observer pole {p.real:g}{p.imag:+g}j is repeated")
         if _near_any(p, plant_poles):
             raise SpecError(f"observer pole {p.real:g}{p.imag:+g}j equals a plant pole of {model.label()}")
@@ -203,7 +210,7 @@ def constraint_vector(model: PlantModel, lam: complex, bank: ObserverBank) -> np
     y = model.C[0] @ nu
     no = bank.n_states
     if no:
-        if _near_any(lam, np.array(bank.poles())):
+        if _near_any(lam, bank.poles()):
             raise SpecError(f"assigned pole {lam.real:g}{lam.imag:+g}j equals an observer pole")
         gamma = np.linalg.solve(lam * np.eye(no) - bank.Lo, bank.G[:, 0] - bank.To[:, 0] * y)
     else:
@@ -265,19 +272,19 @@ def solve_gains(
     """
     cols: list[np.ndarray] = []
     rhs: list[float] = []
-    labels: list[str] = []
+    sources: list[tuple[complex, PlantModel, str]] = []  # what each column is, put in words when one is dropped
     for a in assignments:
         for p in a.poles:
-            w = constraint_vector(a.model, complex(p), bank)
-            lab = f"{complex(p).real:g}{complex(p).imag:+g}j on {a.model.label()}"
-            if complex(p).imag != 0:
+            p = complex(p)
+            w = constraint_vector(a.model, p, bank)
+            if p.imag != 0:
                 cols += [w.real, w.imag]
                 rhs += [1.0, 0.0]
-                labels += [lab + " (re)", lab + " (im)"]
+                sources += [(p, a.model, " (re)"), (p, a.model, " (im)")]
             else:
                 cols.append(w.real)
                 rhs.append(1.0)
-                labels.append(lab)
+                sources.append((p, a.model, ""))
     W = np.array(cols).T
     if not direct_feedthrough:
         W = W[1:]  # the row of Ky: structurally zero
@@ -295,7 +302,8 @@ def solve_gains(
     dropped: list[str] = []
     for j in range(Ws.shape[1]):
         if keep and similar[j, keep].any():
-            dropped.append(labels[j])
+            p, model, part = sources[j]
+            dropped.append(f"{p.real:g}{p.imag:+g}j on {model.label()}{part}")
             continue
         keep.append(j)
     if len(keep) > n_gains:

@@ -16,8 +16,6 @@ from collections.abc import Callable
 
 from playwright.sync_api import BrowserContext, Locator, Page, expect
 
-SETTLE_MS = 400  # a typed value reaches the UI server (the browser's 50 ms sender, then the round trip)
-
 
 def wait_until(what: str, check: Callable[[], object], timeout_s: float = 20.0, every_s: float = 0.2) -> object:
     """Poll ``check`` until it returns something truthy (Python Playwright has no expect.poll)."""
@@ -82,10 +80,10 @@ class OperatorPage:
         button.click()
 
     def type_number(self, label: str, value: float) -> None:
+        """Type a number; the caller waits for its panel's echo (what the button will send) before clicking."""
         box = self.field(label)
         box.fill(f"{value:g}")
         box.press("Tab")
-        self.page.wait_for_timeout(SETTLE_MS)
 
     def type_spec(self, text: str) -> None:
         """The spec editor: the page's only visible text area (viser does not tie a text area to its
@@ -93,7 +91,8 @@ class OperatorPage:
         area = self.page.locator("textarea:visible")
         expect(area).to_have_count(1)
         area.fill(text)
-        self.page.wait_for_timeout(SETTLE_MS)
+        # the UI server holds the whole text before a click may use it (it travels from the browser on its own)
+        expect(self.hook("spec-typed")).to_have_attribute("data-chars", str(len(text)), timeout=15_000)
 
     def choose(self, label: str, option: str) -> None:
         box = self.field(label)
@@ -109,7 +108,8 @@ class OperatorPage:
         self.expect_logged_in(False)
         box = self.text_field("Operator token")
         box.fill(token)
-        self.page.wait_for_timeout(SETTLE_MS)  # the typed value reaches the UI before the click
+        # the UI server holds the whole token before the click (it travels from the browser on its own)
+        expect(self.hook("token-typed")).to_have_attribute("data-chars", str(len(token.strip())), timeout=15_000)
         self.click("Log in")
         self.expect_logged_in()
         expect(box).to_be_hidden()

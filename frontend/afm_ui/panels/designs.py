@@ -53,6 +53,9 @@ class DesignsPanel:
         gui = tab.gui
         self._preset = gui.add_button("Synthesise paper preset", icon=viser.Icon.CPU)
         self._spec = gui.add_text("Spec (JSON)", "", multiline=True, hint="a design spec (format afm-spec/1)")
+        # how much of the spec this server holds (a typed text travels from the browser on its own, throttled)
+        self._typed = gui.add_html("")
+        self._spec.on_update(lambda _: self._show_typed())
         self._edit = gui.add_button("Edit spec of the selected design")
         self._submit_spec = gui.add_button("Synthesise this spec", icon=viser.Icon.CPU)
         self._progress = gui.add_progress_bar(0.0, visible=False)
@@ -72,6 +75,15 @@ class DesignsPanel:
         self._edit.on_click(lambda _: tab.background("Edit spec", self._fill_spec))
         self._load_button.on_click(lambda _: self._load_selected())
         self._designs.on_update(self._on_select)
+
+    def _show_typed(self) -> None:
+        n = len(self._spec.value)
+        self._typed.content = (
+            f'<div data-testid="spec-typed" data-chars="{n}" style="font-size:0.85em">'
+            f"Synthesise sends {n} characters</div>"
+            if n
+            else ""
+        )
 
     # --- jobs ---
     def _submit_edited(self) -> None:
@@ -144,6 +156,7 @@ class DesignsPanel:
             return
         doc = await self._document(design_id)
         self._spec.value = json.dumps(doc.spec.model_dump(mode="json"), indent=1)
+        self._show_typed()
 
     def _load_selected(self) -> None:
         design_id = self._selected()

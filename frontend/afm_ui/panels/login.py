@@ -26,6 +26,10 @@ class LoginPanel:
         gui = tab.gui
         self._state = gui.add_html("")
         self._token = gui.add_text("Operator token", "", hint="the operator token (DATA_DIR/operator-token)")
+        # how much of a token this server holds (its length, never the token): a typed value travels from the
+        # browser on its own throttled sender, so the operator, and a test, sees it arrived before "Log in"
+        self._typed = gui.add_html("")
+        self._token.on_update(lambda _: self._show_typed())
         self._login = gui.add_button("Log in", icon=viser.Icon.LOGIN, hint="operate the instrument from this tab")
         self._logout = gui.add_button("Log out", icon=viser.Icon.LOGOUT, visible=False)
         self._login.on_click(lambda _: self._submit())
@@ -42,6 +46,7 @@ class LoginPanel:
     def _submit(self) -> None:
         token = self._token.value.strip()
         self._token.value = ""  # off the screen and out of the GUI state at once
+        self._show_typed()
         if not token:
             self.refuse("Log in: type the operator token first.")
             return
@@ -77,8 +82,17 @@ class LoginPanel:
             self.refresh()
         self._tab.notify("Logged out", "This tab watches only (Retract still works).", "gray", 4.0)
 
+    def _show_typed(self) -> None:
+        n = len(self._token.value.strip())
+        self._typed.content = (
+            f'<div data-testid="token-typed" data-chars="{n}" style="font-size:0.85em">{n} characters typed</div>'
+            if n
+            else ""
+        )
+
     def refresh(self) -> None:
         logged_in = self._tab.session.logged_in
+        self._typed.visible = not logged_in
         self._token.visible = not logged_in
         self._login.visible = not logged_in
         self._login.disabled = self._busy

@@ -119,12 +119,16 @@ class Emulator:
 
 
 @contextlib.contextmanager
-def emulator(port: int = 0, sim: Path | None = None, *, wait: bool = True) -> Iterator[Emulator]:
+def emulator(
+    port: int = 0, sim: Path | None = None, *, wait: bool = True, actuator: Path | None = None
+) -> Iterator[Emulator]:
     """``afm target-emulator --port PORT`` (0: a free one, read back from what it prints).
 
-    ``wait=False`` returns at once (with a known ``port``), so that a service can start alongside.
+    ``wait=False`` returns at once (with a known ``port``), so that a service can start alongside;
+    ``actuator`` is the emulated stage, hidden from the backend (``--actuator``).
     """
     args = ["target-emulator", "--port", str(port)] + (["--sim", str(sim)] if sim else [])
+    args += ["--actuator", str(actuator)] if actuator else []
     proc = _spawn(*args)
     try:
         em = Emulator(proc, port)
@@ -180,10 +184,15 @@ def service(data_dir: Path, target: str) -> Iterator[Service]:
 
 
 @contextlib.contextmanager
-def emulator_and_service(data_dir: Path, sim: Path | None = None) -> Iterator[tuple[Emulator, Service]]:
+def emulator_and_service(
+    data_dir: Path, sim: Path | None = None, actuator: Path | None = None
+) -> Iterator[tuple[Emulator, Service]]:
     """Both processes, started side by side (the backend keeps trying until the emulator listens)."""
     port = free_port()
-    with emulator(port, sim, wait=False) as em, service(data_dir, f"tcp://127.0.0.1:{port}") as svc:
+    with (
+        emulator(port, sim, wait=False, actuator=actuator) as em,
+        service(data_dir, f"tcp://127.0.0.1:{port}") as svc,
+    ):
         em.wait_ready()
         svc.wait_ready()
         yield em, svc

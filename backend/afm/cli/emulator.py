@@ -30,6 +30,13 @@ def register(sub) -> None:
     p.add_argument("--port", type=_port, required=True, help="TCP port to listen on (0 picks a free one)")
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only)")
     p.add_argument("--sim", type=Path, metavar="FILE", help="simulation settings, afm-sim/1 (default: every effect on)")
+    p.add_argument(
+        "--actuator",
+        type=Path,
+        metavar="FILE",
+        help="the emulated stage, afm-actuator/1, hidden from the backend (overrides the settings' actuator_file; "
+        "default: the uploaded design's nominal model)",
+    )
     p.add_argument("--quiet", action="store_true", help="only warnings on stderr")
     p.set_defaults(run=run_emulator_cmd)
 
@@ -39,6 +46,11 @@ def run_emulator_cmd(args) -> int:
     from afm.simulation.config import load_sim_config
 
     config = load_sim_config(args.sim)
+    if args.actuator is not None:
+        from afm.model.actuator import load_actuator
+
+        load_actuator(args.actuator)  # a bad file is exit 2 here, its problem named
+        config = config.model_copy(update={"actuator_file": str(args.actuator)})
     from afm.targets.emulator import run_emulator
     from afm.targets.wire import PROTOCOL_VERSION
 

@@ -164,6 +164,12 @@ class SimConfig(_Strict):
     sample: SampleCfg = SampleCfg()
     seed: int = Field(default=1, ge=0)
     faults: list[FaultCfg] = Field(default=[], max_length=64, description="injected faults (tests, training)")
+    actuator_file: str | None = Field(
+        default=None,
+        description="the simulated stage, hidden from the design (afm-actuator/1, read as given like probe.file): its "
+        "nominal model is the plant when no model is given and its gain range bounds the hysteresis' slopes; "
+        "default: the design's own nominal model and box",
+    )
 
     @model_validator(mode="after")
     def _check(self) -> SimConfig:
@@ -197,9 +203,17 @@ def default_sim_path() -> Path:
 
 
 def load_sim_config(path: str | Path | None = None) -> SimConfig:
-    """Read and validate simulation settings (default: every effect on)."""
+    """Read and validate simulation settings (default: every effect on), and the actuator file they name."""
     p = Path(path) if path is not None else default_sim_path()
-    return parse_sim_config(read_json(p, "simulation settings file", ModelFileError), str(p))
+    cfg = parse_sim_config(read_json(p, "simulation settings file", ModelFileError), str(p))
+    if cfg.actuator_file is not None:
+        from afm.model.actuator import load_actuator
+
+        try:  # now, not when a simulator is first built: a bad file is refused where it is named
+            load_actuator(cfg.actuator_file)
+        except ModelFileError as exc:
+            raise ModelFileError(f"{p}: actuator_file: {exc}") from None
+    return cfg
 
 
 def parse_sim_config(raw: object, source: str = "simulation settings") -> SimConfig:

@@ -28,7 +28,9 @@ import numpy as np
 
 from afm.design.document import compensators_from_doc, controller_from_doc, model_from_doc
 from afm.errors import AFMError
+from afm.model.actuator import load_actuator
 from afm.model.controller import Controller
+from afm.model.grid import nominal_model
 from afm.model.plant import PlantModel
 from afm.simulation import kernel as kn
 from afm.simulation.config import SimConfig, load_sim_config
@@ -322,7 +324,10 @@ class Simulator:
             raise ValueError(f"controllers may replace {' and '.join(CONTROLLERS)}, not {', '.join(sorted(unknown))}")
         self.design = design
         self.config = cfg = config or load_sim_config()
-        self.model = model or model_from_doc(design.c2.nominal)
+        # the simulated stage: the caller's model, else the hidden actuator's nominal model (a truth the design and an
+        # identification do not see), else the design's own nominal model
+        hidden = load_actuator(cfg.actuator_file) if cfg.actuator_file is not None and model is None else None
+        self.model = model or (nominal_model(hidden) if hidden is not None else model_from_doc(design.c2.nominal))
         self.probe = probe or load_probe(cfg.probe.file)
         if decimation < 1:
             raise ValueError("decimation must be >= 1")
@@ -337,8 +342,8 @@ class Simulator:
         self.plant = discretise_plant(self.model, self.dt, cfg.true_delay.enabled)
         self.x = np.zeros(self.plant.Phi.shape[0])
         self.ring = np.zeros(max(4, int(np.ceil(self.plant.delay_samples)) + 4))
-        gmin = design.actuator.static_gain_m_per_v.min
-        gmax = design.actuator.static_gain_m_per_v.max
+        box = (hidden or design.actuator).static_gain_m_per_v  # the local slopes stay inside the stage's own box
+        gmin, gmax = box.min, box.max
         hc = cfg.hysteresis  # this model's own hysteresis: its gain kept, its slopes around it, inside the box
         self.hyst = hysteresis_for_gain(
             self.model.static_gain_m_per_v, hc.slope_spread, gmin, gmax, hc.n_operators, hc.max_threshold_v,

@@ -24,6 +24,7 @@ import pytest
 from websockets.sync.client import connect
 
 from afm.protocols.sweep import read_sweep_csv
+from tests.hidden_stage import HIDDEN_GAIN, hidden_actuator
 
 from .conftest import RawClient, emulator, emulator_and_service, free_port, service, wait_for
 
@@ -97,7 +98,9 @@ def land_until_approaching(op: httpx.Client) -> dict:
 
 
 def test_the_emulator_path_lands_the_tip(tmp_path):
-    with emulator_and_service(tmp_path / "data") as (em, svc), svc.client("operator") as op:
+    """The backend uploads the paper design (made for the bundled box); the emulated stage is a hidden one."""
+    stage = hidden_actuator(tmp_path)  # stiffer (20 nm/V), faster (resonances x1.2), another delay
+    with emulator_and_service(tmp_path / "data", actuator=stage) as (em, svc), svc.client("operator") as op:
         h = wait_online(op)
         assert (h["status"], h["target_kind"], h["target_address"]) == ("ok", "tcp", em.address)
         assert h["loop_rate_hz"] == 50000.0 and h["loop_mode"] == "retracted"
@@ -126,6 +129,10 @@ def test_the_emulator_path_lands_the_tip(tmp_path):
         assert max(max(f["z_m"]) for f in frames) > 8e-7  # the approach, seen in the samples
         assert ws.events("contact_detected") and ws.events("contact_threshold")
         assert st["detection_z_m"] > 5e-7 and st["online_controller"] == "c2" and st["phase"] == "landed"
+        # the voltage that holds the landed position is the hidden stage's: u ~ z / 20 nm/V (the hysteresis' average
+        # slope from rest is the stage's gain), not z / 12.4 nm/V as on the design's nominal model
+        assert st["u_v"] == pytest.approx(st["z_m"] / HIDDEN_GAIN, rel=0.15)
+        assert st["u_v"] < 0.8 * st["z_m"] / 12.4e-9
 
         # landed: the selector and a sweep go through the target as well
         r = op.post("/api/loop/selector", json={"position": "force"})

@@ -171,11 +171,12 @@ class SweepsPanel:
 
     # --- starting a sweep ---
     def _show_request(self) -> None:
-        omega, amp, cycles = float(self._omega.value), float(self._amplitude.value), float(self._cycles.value)
+        # the values as _submit sends them (whole cycles)
+        omega, amp, cycles = float(self._omega.value), float(self._amplitude.value), int(self._cycles.value)
         self._request.content = (
             f'<div data-testid="sweep-request" data-omega-rad-s="{omega:g}" data-amplitude-nm="{amp:g}" '
-            f'data-cycles="{cycles:g}" style="font-size:0.85em">Start sends: {omega:g} rad/s, {amp:g} nm, '
-            f"{cycles:g} cycles</div>"
+            f'data-cycles="{cycles}" style="font-size:0.85em">Start sends: {omega:g} rad/s, {amp:g} nm, '
+            f"{cycles} cycles</div>"
         )
 
     def _submit(self) -> None:

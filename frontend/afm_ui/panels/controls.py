@@ -140,13 +140,15 @@ class SelectorControl:
 
     A dropdown shows which position is active (a button group would not).
     While this tab's move is on its way, the periodic state does not
-    overwrite the dropdown (it would flick back for a moment).
+    overwrite the dropdown (it would flick back for a moment), and the state
+    writes it only when the loop's position changes (or after a refused move).
     """
 
     def __init__(self, tab: Tab):
         self._tab = tab
         gui = tab.gui
         self._pending = False
+        self._seen: str | None = None  # the loop's position last written into the dropdown from its state
         self._dropdown = gui.add_dropdown(
             "Selector",
             tuple(d.SELECTOR_LABELS.values()),
@@ -171,24 +173,36 @@ class SelectorControl:
     async def _move(self, position: str) -> None:
         try:
             info = await self._tab.backend.set_selector(self._tab.session, position)
-        finally:
+        except BaseException:
             self._pending = False
-        if info is not None:
-            self._tab.model.last_switch = info
-            self._tab.notify(
-                f"Selector on {d.SELECTOR_LABELS[position]}",
-                f"{d.controller_label(info.from_controller)} -> {d.controller_label(info.to_controller)}: "
-                f"voltage jump {d.voltage_jump(info.jump_v)}",
-                color="violet",
-                auto_close_s=5.0,
-            )
+            self.refresh(force=True)  # refused or failed: the loop's position again
+            raise
+        self._pending = False
+        if info is None:
+            self.refresh(force=True)
+            return
+        # the dropdown already shows the new position; the state messages follow (an unchanged, older one is not
+        # written back: refresh writes on a change of the loop's position)
+        self._tab.model.last_switch = info
+        self._tab.notify(
+            f"Selector on {d.SELECTOR_LABELS[position]}",
+            f"{d.controller_label(info.from_controller)} -> {d.controller_label(info.to_controller)}: "
+            f"voltage jump {d.voltage_jump(info.jump_v)}",
+            color="violet",
+            auto_close_s=5.0,
+        )
         self.refresh()
 
-    def refresh(self) -> None:
+    def refresh(self, force: bool = False) -> None:
         st = self._tab.model.state
         self._dropdown.disabled = not self._tab.availability().selector
-        if st is not None and not self._pending:
-            self._dropdown.value = d.SELECTOR_LABELS[st.selector]  # also reverts a refused move
+        # written when the loop's position changed (or, forced, after a refused move), not at every state message:
+        # a periodic write could land between the operator's choice reaching this server and _on_change reading
+        # it, and the move would then send the old position (seen in the e2e suite: "Force control" chosen, the
+        # selector stayed on controller 2)
+        if st is not None and not self._pending and (force or st.selector != self._seen):
+            self._dropdown.value = d.SELECTOR_LABELS[st.selector]
+            self._seen = st.selector
         self._switch.content = switch_html(self._tab.model.last_switch)
 
 

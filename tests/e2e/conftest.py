@@ -32,7 +32,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.service.conftest import keep_lease_id
+from tests.service.conftest import SIM_SPEED, keep_lease_id
 
 ROOT = Path(__file__).resolve().parents[2]
 BIN = Path(sys.executable).parent
@@ -123,7 +123,7 @@ def _wait_http(url: str, proc: Proc, timeout_s: float) -> None:
 
 def start_backend(data_dir: Path, port: int, sim: Path | None = None) -> Proc:
     """``afm serve`` with the simulated AFM (its settings ``sim``: e.g. a fault scenario), answering on /api/health."""
-    args = [str(BIN / "afm"), "serve", "--port", str(port), "--data", str(data_dir)]
+    args = [str(BIN / "afm"), "serve", "--port", str(port), "--data", str(data_dir), "--sim-speed", f"{SIM_SPEED:g}"]
     proc = Proc("afm serve", args + (["--sim", str(sim)] if sim is not None else []), clean_env())
     proc.wait_for_line(r"afm serve: http://", 60)
     _wait_http(f"http://127.0.0.1:{port}/api/health", proc, 60)

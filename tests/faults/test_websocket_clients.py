@@ -50,7 +50,8 @@ WATCH_MIN_S = 1.0
 
 @pytest.fixture(scope="module")
 def service(tmp_path_factory):
-    with serve_cli(tmp_path_factory.mktemp("ws-faults")) as svc:
+    # real time: the rates and the memory bounds below are per wall-clock second
+    with serve_cli(tmp_path_factory.mktemp("ws-faults"), "--sim-speed", "1") as svc:
         yield svc
 
 

@@ -30,6 +30,10 @@ from afm.service.app import create_app
 from afm.service.settings import Settings
 
 TERMINAL = {"done", "failed", "cancelled"}
+#: pace of the simulated AFM in the tests' services (``--sim-speed``): the same physics, plans and records in
+#: simulated time, a landing in a quarter of the wall time (the suite runs about 25 of them). Tests of the
+#: loop's real time (deadline misses) run it at 1.
+SIM_SPEED = 4.0
 
 
 @dataclass
@@ -78,6 +82,8 @@ def serve_in_thread(data_dir: Path, *, live_loop: bool = False, **settings) -> I
 
     ``live_loop``: with the simulated loop (started by the app's lifespan), as ``afm serve`` runs it.
     """
+    if settings.get("target", "sim") == "sim":
+        settings.setdefault("sim_speed", SIM_SPEED)
     app = create_app(Settings(data_dir=data_dir, port=0, **settings), live_loop=live_loop)
     sock = socket.socket()
     sock.bind(("127.0.0.1", 0))
@@ -106,7 +112,12 @@ def clean_env(**extra: str) -> dict[str, str]:
 
 @contextlib.contextmanager
 def serve_cli(data_dir: Path, *args: str, env: dict[str, str] | None = None) -> Iterator[Service]:
-    """``afm serve --port 0`` as a separate process; stopped with SIGTERM (or killed by the test)."""
+    """``afm serve --port 0`` as a separate process; stopped with SIGTERM (or killed by the test).
+
+    The simulated AFM runs at :data:`SIM_SPEED` unless ``args`` say otherwise.
+    """
+    if "--sim-speed" not in args and "--target" not in args:
+        args = ("--sim-speed", f"{SIM_SPEED:g}", *args)
     proc = subprocess.Popen(
         [sys.executable, "-m", "afm.cli", "serve", "--port", "0", "--data", str(data_dir), *args],
         stdout=subprocess.PIPE,

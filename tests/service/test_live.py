@@ -21,7 +21,7 @@ import websockets
 from afm.protocols.sweep import read_sweep_csv
 from afm_shared.schemas import SweepRequest
 from tests.aio import run_in_own_loop
-from tests.service.conftest import serve_cli, wait_loop
+from tests.service.conftest import SIM_SPEED, serve_cli, wait_loop
 
 pytestmark = [pytest.mark.xdist_group("live"), pytest.mark.slow]
 
@@ -118,6 +118,7 @@ def test_health_reports_the_running_simulated_loop(service):
     h = httpx.get(f"{service.url}/api/health").json()
     assert h["status"] == "ok" and h["target_kind"] == "sim" and h["target_online"]
     assert h["loop_rate_hz"] == 50000.0 and h["deadline_misses"] >= 0
+    assert h["sim_speed"] == SIM_SPEED  # the suite's pace (--sim-speed), said where a client can see it
     t1 = httpx.get(f"{service.url}/api/loop").json()["time_s"]
     # the simulated clock runs on (how closely it follows real time is a benchmark, bench/bench_service.py)
     with httpx.Client(base_url=service.url) as c:

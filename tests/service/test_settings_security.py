@@ -42,6 +42,11 @@ def test_bad_targets_are_named(text):
         ({"operator_token": "short"}, "at least 16"),
         ({"operator_token": "x" * 20 + " y"}, "without spaces"),
         ({"target": "tcp://h"}, "tcp://HOST:PORT"),
+        ({"sim_speed": 0.5}, r"sim_speed \(simulated seconds per second\) must be a number between 1 and 10"),
+        ({"sim_speed": 11}, "sim_speed .* between 1 and 10, got 11"),
+        ({"sim_speed": float("nan")}, "sim_speed .* got nan"),
+        ({"sim_speed": True}, "sim_speed .* got True"),
+        ({"target": "tcp://192.0.2.7:5020", "sim_speed": 4}, "sim_speed applies to the simulated target only"),
     ],
 )
 def test_bad_settings_are_refused(tmp_path, kwargs, message):
@@ -184,6 +189,8 @@ def afm(*args, env=None):
         (["--port", "eighty"], "--port: must be an integer"),
         (["--target", "tcp://nohost"], "--target: target must be 'sim' or 'tcp://HOST:PORT'"),
         (["--target", "hardware"], "--target: target must be"),
+        (["--sim-speed", "20"], "sim_speed (simulated seconds per second) must be a number between 1 and 10, got 20"),
+        (["--sim-speed", "fast"], "--sim-speed: invalid float value: 'fast'"),
     ],
 )
 def test_serve_refuses_bad_options(args, message, tmp_path):

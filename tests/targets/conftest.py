@@ -27,7 +27,7 @@ import httpx
 import pytest
 
 from afm.targets.wire import PROTOCOL_VERSION, BackendHello, FrameDecoder, Ping, decode, encode
-from tests.service.conftest import keep_lease_id
+from tests.service.conftest import SIM_SPEED, keep_lease_id
 
 #: process start-up is seconds on a quiet machine; CI machines are not always quiet
 START_TIMEOUT_S = 90.0
@@ -120,14 +120,20 @@ class Emulator:
 
 @contextlib.contextmanager
 def emulator(
-    port: int = 0, sim: Path | None = None, *, wait: bool = True, actuator: Path | None = None
+    port: int = 0,
+    sim: Path | None = None,
+    *,
+    wait: bool = True,
+    actuator: Path | None = None,
+    speed: float = SIM_SPEED,
 ) -> Iterator[Emulator]:
     """``afm target-emulator --port PORT`` (0: a free one, read back from what it prints).
 
     ``wait=False`` returns at once (with a known ``port``), so that a service can start alongside;
-    ``actuator`` is the emulated stage, hidden from the backend (``--actuator``).
+    ``actuator`` is the emulated stage, hidden from the backend (``--actuator``); ``speed`` its pace
+    (``--sim-speed``, the suite's by default).
     """
-    args = ["target-emulator", "--port", str(port)] + (["--sim", str(sim)] if sim else [])
+    args = ["target-emulator", "--port", str(port), "--sim-speed", f"{speed:g}"] + (["--sim", str(sim)] if sim else [])
     args += ["--actuator", str(actuator)] if actuator else []
     proc = _spawn(*args)
     try:
@@ -172,8 +178,12 @@ class Service:
 
 @contextlib.contextmanager
 def service(data_dir: Path, target: str) -> Iterator[Service]:
-    """``afm serve --port 0 --target TARGET`` with its own data folder; call ``wait_ready()``."""
-    proc = _spawn("serve", "--port", "0", "--data", str(data_dir), "--target", target)
+    """``afm serve --port 0 --target TARGET`` with its own data folder; call ``wait_ready()``.
+
+    The simulated target runs at the suite's pace (:data:`tests.service.conftest.SIM_SPEED`).
+    """
+    pace = ("--sim-speed", f"{SIM_SPEED:g}") if target == "sim" else ()
+    proc = _spawn("serve", "--port", "0", "--data", str(data_dir), "--target", target, *pace)
     try:
         yield Service(proc, data_dir)
     except BaseException:

@@ -163,8 +163,9 @@ def test_the_upload_is_the_simulators_own_discretisation(design, upload):
         ([], "--port"),
         (["--port", "0", "--sim", "/nonexistent/sim.json"], "does not exist"),
         (["--port", "0", "--host", "no-such-host.invalid"], "cannot listen on"),
+        (["--port", "0", "--sim-speed", "0"], "sim_speed (simulated seconds per second) must be a number between 1"),
     ],
-    ids=["port-range", "port-text", "no-port", "bad-sim", "bad-host"],
+    ids=["port-range", "port-text", "no-port", "bad-sim", "bad-host", "bad-speed"],
 )
 def test_bad_options_exit_2_with_a_message(args, message):
     r = subprocess.run(

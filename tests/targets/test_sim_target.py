@@ -10,13 +10,14 @@ import pytest
 import afm.protocols.supervisor as supervisor_module
 from afm.design import load_design
 from afm.targets.sim import SimTarget
+from tests.service.conftest import SIM_SPEED
 
 #: how long the wrapped tuning sleeps before the real one: long enough that a loop blocked by it would stand still
 SLOW_S = 0.5
 
 
 def test_the_pid_tuning_runs_off_the_loop_thread_and_the_loop_advances_meanwhile(monkeypatch):
-    target = SimTarget(load_design(), "paper-default")
+    target = SimTarget(load_design(), "paper-default", speed=SIM_SPEED)
     real_tune = supervisor_module._tune
     seen: dict = {}
     events: list[dict] = []
@@ -44,6 +45,26 @@ def test_the_pid_tuning_runs_off_the_loop_thread_and_the_loop_advances_meanwhile
         assert target.state().mode == "in_contact_region"
     finally:
         target.stop()
+
+
+def test_the_pace_is_the_speed_asked_and_never_faster():
+    """``speed`` simulated seconds per wall-clock second: never ahead of it; behind only by counted misses."""
+    with pytest.raises(ValueError, match="speed must be a positive number"):
+        SimTarget(load_design(), "paper-default", speed=0)
+    target = SimTarget(load_design(), "paper-default", speed=4.0)
+    t0 = time.monotonic()
+    target.start()
+    try:
+        time.sleep(1.0)
+        st, wall = target.state(), time.monotonic() - t0
+        stats = target.stats()
+    finally:
+        target.stop()
+    # the loop computes what is due at each tick: at most one tick (1 ms) ahead of the pace
+    assert st.time_s <= 4.0 * (wall + target.tick_s) + 1e-3, (st.time_s, wall)  # + the 10 warm-up samples
+    # faster than real time, unless the machine held the loop back: then its misses say so
+    assert st.time_s > wall or stats.deadline_misses > 0, (st.time_s, wall, stats)
+    assert target.health()["sim_speed"] == 4.0
 
 
 def test_the_loop_runner_adapts_every_simulator_it_builds_and_lands_only_the_plans_it_was_given():

@@ -337,7 +337,7 @@ def test_telemetry_reconnects_after_the_backend_drops_the_stream():
         await ws.send(frame(np.arange(5) * 1e-3).model_dump_json())
         if connections == 1:
             return  # closes: a backend restart, as the UI sees it
-        await asyncio.sleep(10)
+        await ws.wait_closed()  # the second stays open until the test closes the server
 
     async def go() -> Sink:
         sink = Sink()
@@ -363,7 +363,7 @@ def test_telemetry_reconnects_after_the_backend_drops_the_stream():
 def test_a_silent_backend_counts_as_lost():
     async def handler(ws):
         await ws.send(hello_text())
-        await asyncio.sleep(10)  # frozen: TCP is up, nothing comes
+        await ws.wait_closed()  # frozen: TCP is up, nothing comes until the test closes the server
 
     async def go() -> Sink:
         sink = Sink()

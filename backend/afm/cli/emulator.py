@@ -37,15 +37,24 @@ def register(sub) -> None:
         help="the emulated stage, afm-actuator/1, hidden from the backend (overrides the settings' actuator_file; "
         "default: the uploaded design's nominal model)",
     )
+    p.add_argument(
+        "--sim-speed",
+        type=float,
+        default=1.0,
+        metavar="X",
+        help="pace of the emulated instrument, simulated seconds per second (default 1: real time; at most 10)",
+    )
     p.add_argument("--quiet", action="store_true", help="only warnings on stderr")
     p.set_defaults(run=run_emulator_cmd)
 
 
 def run_emulator_cmd(args) -> int:
     # options first (a bad --sim file is exit 2 before anything heavy is imported)
+    from afm.service.settings import check_sim_speed
     from afm.simulation.config import load_sim_config
 
     config = load_sim_config(args.sim)
+    speed = check_sim_speed(args.sim_speed)
     if args.actuator is not None:
         from afm.model.actuator import load_actuator
 
@@ -64,11 +73,11 @@ def run_emulator_cmd(args) -> int:
         shown = f"[{host}]" if ":" in host else host
         print(
             f"afm target-emulator: listening on tcp://{shown}:{port} ({PROTOCOL_VERSION}, "
-            f"{config.sample_rate_hz:g} Hz)",
+            f"{config.sample_rate_hz:g} Hz{'' if speed == 1 else f', {speed:g}x real time'})",
             flush=True,
         )
         if host in ("0.0.0.0", "::"):
             print("WARNING: listening on every network interface: anyone who can connect commands the instrument")
 
-    run_emulator(args.host, args.port, config, on_ready=ready)
+    run_emulator(args.host, args.port, config, on_ready=ready, speed=speed)
     return 0

@@ -43,6 +43,12 @@ def register(sub) -> None:
         help="settings of the simulated instrument, afm-sim/1 (e.g. a fault scenario); default: every effect on",
     )
     p.add_argument(
+        "--sim-speed",
+        type=float,
+        metavar="X",
+        help="pace of the simulated instrument, simulated seconds per second (default 1: real time; at most 10)",
+    )
+    p.add_argument(
         "--data",
         type=Path,
         metavar="DIR",
@@ -83,6 +89,7 @@ def run_serve_cmd(args) -> int:
         target=args.target,
         data_dir=args.data,
         sim_file=args.sim,
+        sim_speed=args.sim_speed,
         allowed_hosts=tuple(args.allowed_host) if args.allowed_host else None,
     )
     if settings.sim_file is not None:  # a bad file is exit 2 before anything is bound or imported

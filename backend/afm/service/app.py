@@ -163,7 +163,7 @@ def make_target(settings: Settings, store: Store):
         from afm.simulation.config import load_sim_config
         from afm.targets.sim import SimTarget
 
-        return SimTarget(doc, design_id, load_sim_config(settings.sim_file))
+        return SimTarget(doc, design_id, load_sim_config(settings.sim_file), speed=settings.sim_speed)
     from afm.targets.remote import RemoteTarget
 
     return RemoteTarget(spec.address, doc, design_id)

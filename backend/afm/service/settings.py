@@ -62,6 +62,11 @@ def parse_target(text: str) -> TargetSpec:
     return TargetSpec("tcp", m["ip6"] or m["host"], port)
 
 
+#: fastest pace of the simulated instrument: at 10 the loop computes 500 000 samples per second, a tenth of
+#: one core (README, Benchmarks), and the operator can still follow it
+MAX_SIM_SPEED = 10.0
+
+
 @dataclass(frozen=True)
 class Settings:
     """One service instance.
@@ -84,6 +89,12 @@ class Settings:
         Settings of the simulated instrument (``afm-sim/1``, e.g. with a
         fault scenario); simulated target only. None: every effect on, no
         fault.
+    sim_speed : float
+        Pace of the simulated instrument: simulated seconds per wall-clock
+        second, 1 (real time, the default) to 10; simulated target only.
+        The physics, the plans and every record are in simulated time: a
+        landing at 4 takes a quarter of the wall time with the same curve.
+        For demonstrations and the test suite, not for timing studies.
     allowed_hosts : tuple of str
         Host names (no port) the service answers in the ``Host`` header, on
         top of this machine's loopback names and ``host``
@@ -123,6 +134,7 @@ class Settings:
     operator_token: str | None = None
     lease_s: float = 30.0
     sim_file: Path | None = None
+    sim_speed: float = 1.0
     allowed_hosts: tuple[str, ...] = ()
     control_body_bytes: int = 16 * 1024
     upload_body_bytes: int = 1024 * 1024
@@ -142,6 +154,9 @@ class Settings:
             raise SettingsError("simulation settings apply to the simulated target only (target 'sim')")
         if self.sim_file is not None:
             object.__setattr__(self, "sim_file", Path(self.sim_file))
+        speed = check_sim_speed(self.sim_speed)
+        if parse_target(self.target).kind != "sim" and speed != 1:
+            raise SettingsError("sim_speed applies to the simulated target only (target 'sim')")
         if not (isinstance(self.lease_s, (int, float)) and math.isfinite(self.lease_s) and 0 < self.lease_s <= 3600):
             raise SettingsError(f"lease duration must be between 0 and 3600 s, got {self.lease_s!r}")
         if self.operator_token is not None:
@@ -210,6 +225,24 @@ def _check_limits(settings: Settings) -> None:
             kind = "an integer" if integer else "a number"
             bounds = f"{int(lo)} and {int(hi)}" if integer else f"{lo:g} and {hi:g}"
             raise SettingsError(f"{name} must be {kind} between {bounds}, got {v!r}")
+
+
+def check_sim_speed(speed: object) -> float:
+    """The pace of a simulated instrument, simulated seconds per wall-clock second: 1 to :data:`MAX_SIM_SPEED`.
+
+    >>> check_sim_speed(4)
+    4.0
+
+    Raises
+    ------
+    SettingsError
+        Anything else (a slower pace than real time is not offered).
+    """
+    if isinstance(speed, bool) or not isinstance(speed, (int, float)) or not 1 <= speed <= MAX_SIM_SPEED:
+        raise SettingsError(
+            f"sim_speed (simulated seconds per second) must be a number between 1 and {MAX_SIM_SPEED:g}, got {speed!r}"
+        )
+    return float(speed)
 
 
 MIN_TOKEN_LENGTH = 16

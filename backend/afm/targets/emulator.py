@@ -212,14 +212,15 @@ def apply_upload(sim: Simulator, inst: Installed) -> dict[str, float]:
 # --- the loop -----------------------------------------------------------------------------------
 
 
-def emulated_loop(inst: Installed, config: SimConfig) -> SimTarget:
+def emulated_loop(inst: Installed, config: SimConfig, speed: float = 1.0) -> SimTarget:
     """The target's loop: the reference loop runner (:class:`SimTarget`) running what was uploaded.
 
     Every simulator it builds gets the uploaded controllers, force PID and
     limits (:func:`apply_upload`; the mismatch report is its
-    ``adaptation``), and it lands only with the uploaded protocols.
+    ``adaptation``), and it lands only with the uploaded protocols. ``speed``:
+    simulated seconds per wall-clock second (:class:`SimTarget`).
     """
-    return SimTarget(inst.design, inst.design_id, config, adapt=_installer(inst), protocols=inst.protocols)
+    return SimTarget(inst.design, inst.design_id, config, adapt=_installer(inst), protocols=inst.protocols, speed=speed)
 
 
 def _installer(inst: Installed) -> Callable[[Simulator], dict[str, float]]:
@@ -489,10 +490,14 @@ class Emulator:
         The simulated instrument (its ``sample_rate_hz`` is the target's rate).
     watchdog_s : float
         Link watchdog time.
+    speed : float
+        Pace of the emulated instrument, simulated seconds per wall-clock
+        second (1: real time); the link's timing stays in wall-clock time.
     """
 
-    def __init__(self, config: SimConfig, *, watchdog_s: float = WATCHDOG_S):
+    def __init__(self, config: SimConfig, *, watchdog_s: float = WATCHDOG_S, speed: float = 1.0):
         self.config = config
+        self.speed = speed
         self.watchdog_s = watchdog_s
         self.loop: SimTarget | None = None
         self.installed: Installed | None = None  # what the loop runs
@@ -668,7 +673,7 @@ class Emulator:
         loop = self.loop
         installed = True
         if loop is None:
-            loop = emulated_loop(inst, self.config)
+            loop = emulated_loop(inst, self.config, self.speed)
             loop.subscribe(self._on_event)
             loop.start()
             self.loop, self.installed = loop, inst
@@ -797,7 +802,9 @@ def _plain(obj: object) -> object:
     return obj
 
 
-def run_emulator(host: str, port: int, config: SimConfig, *, on_ready: Callable[[str, int], None]) -> None:
+def run_emulator(
+    host: str, port: int, config: SimConfig, *, on_ready: Callable[[str, int], None], speed: float = 1.0
+) -> None:
     """Bind, start warming up, announce (``on_ready``), serve until interrupted.
 
     Raises
@@ -805,7 +812,7 @@ def run_emulator(host: str, port: int, config: SimConfig, *, on_ready: Callable[
     AFMError
         The address cannot be used.
     """
-    em = Emulator(config)
+    em = Emulator(config, speed=speed)
     bound = em.bind(host, port)
     try:
         em.warm_up()

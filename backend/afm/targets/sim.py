@@ -8,6 +8,9 @@ so the simulator is only ever touched by that thread.
 
 A tick is late when the simulated time lags the wall clock by more than
 ``max_lag_s`` at its start: that is a deadline miss, counted and exposed.
+The pace is real time by default; ``speed`` runs the simulated instrument
+faster (or slower) than the wall clock, e.g. for demonstrations and the
+test suite: the physics, the plans and every record stay in simulated time.
 
 Whatever happens in a tick ends in a known state: a safety trip or a sensor
 fault with no protocol running gets a supervisor to report it and finish
@@ -70,6 +73,9 @@ class SimTarget:
     protocols : mapping, optional
         The plans :meth:`land` may run, by name; by default the bundled ones
         and plan files (:func:`afm.protocols.plan.load_protocol`).
+    speed : float, optional
+        Simulated seconds per wall-clock second (1: real time, the default).
+        Deadlines (``tick_s``, ``max_lag_s``) stay in wall-clock time.
     """
 
     kind = "sim"
@@ -86,7 +92,11 @@ class SimTarget:
         tick_s: float = 1e-3,
         max_lag_s: float = 5e-3,
         ring_capacity: int = 1 << 19,
+        speed: float = 1.0,
     ):
+        if not (isinstance(speed, (int, float)) and 0 < speed < float("inf")):
+            raise ValueError(f"speed must be a positive number of simulated seconds per second, got {speed!r}")
+        self.speed = float(speed)
         self._adapt, self._protocols = adapt, protocols
         self.adaptation: dict[str, float] = {}
         self.config = config or load_sim_config()
@@ -145,24 +155,24 @@ class SimTarget:
         # the loop needs the GIL only briefly between chunks; with the default 5 ms switch interval a busy
         # request thread could hold it that long every time
         sys.setswitchinterval(5e-4)
-        fs = self.config.sample_rate_hz
+        per_s = self.config.sample_rate_hz * self.speed  # samples per wall-clock second
         t0 = time.monotonic()
         done = 0
         while self._running.is_set():
             self._drain_commands()
             now = time.monotonic()
-            due = int((now - t0) * fs) - done
-            if due / fs > self.max_lag_s:
+            due = int((now - t0) * per_s) - done
+            if due / per_s > self.max_lag_s:
                 self._misses += 1
-                self._worst = max(self._worst, due / fs)
-            n = min(due, int(0.05 * fs))  # never more than 50 ms in one go
+                self._worst = max(self._worst, due / per_s)
+            n = min(due, int(0.05 * per_s))  # never more than 50 ms (wall clock) in one go
             if n > 0:
                 self._advance(n)
                 done += n
                 if due > n:  # far behind (the process was stopped): resynchronise rather than race
-                    done = int((now - t0) * fs)
+                    done = int((now - t0) * per_s)
             self._update_snapshot()
-            pause = t0 + done / fs + self.tick_s - time.monotonic()
+            pause = t0 + done / per_s + self.tick_s - time.monotonic()
             if pause > 0:
                 time.sleep(min(pause, self.tick_s))
 
@@ -536,6 +546,7 @@ class SimTarget:
             "loop_rate_hz": st.loop_rate_hz,
             "deadline_misses": st.deadline_misses,
             "worst_lateness_s": st.worst_lateness_s,
+            "sim_speed": self.speed,
         }
 
     def model_description(self) -> dict:

@@ -50,6 +50,11 @@ class HealthResponse(_Msg):
     loop_rate_hz: float
     deadline_misses: int
     worst_lateness_s: float
+    sim_speed: float | None = Field(
+        default=None,
+        description="simulated seconds per wall-clock second of the simulated target (1: real time); "
+        "None for a hardware target",
+    )
     uptime_s: float
 
 

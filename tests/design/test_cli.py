@@ -129,13 +129,17 @@ def test_analyze_montecarlo(tmp_path):
         (["design", "--spec", "missing.json"], "does not exist"),
         (["design"], "one of the arguments --preset --spec is required"),
         (["design", "--preset", "paper", "--out", "/no/such/dir/d.json"], "does not exist"),
+        (["design", "--preset", "paper", "--actuator", "missing.json"], "missing.json"),
+        (["design", "--preset", "paper", "--actuator", "NOT_A_MODEL"], "not-a-model.json: name: Field required"),
         (["analyze", "missing.json", "--montecarlo", "5", "--out", "mc.json"], "does not exist"),
         (["analyze", "DESIGN", "--montecarlo", "0", "--out", "mc.json"], "--montecarlo"),
         (["analyze", "DESIGN", "--montecarlo", "ten", "--out", "mc.json"], "invalid int value"),
     ],
 )
 def test_bad_command_lines_exit_2_with_a_message_and_no_traceback(tmp_path, args, message):
+    (tmp_path / "not-a-model.json").write_text(json.dumps({"format": "afm-actuator/1", "modes": []}))
     args = [str(default_design_path()) if a == "DESIGN" else a for a in args]
+    args = ["not-a-model.json" if a == "NOT_A_MODEL" else a for a in args]
     r = afm(*args, cwd=tmp_path)
     assert r.returncode == 2
     assert message in r.stderr

@@ -16,6 +16,12 @@ def register(sub) -> None:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--preset", help="a bundled spec: paper")
     src.add_argument("--spec", type=Path, help="a design spec file (JSON, format afm-design-spec/1)")
+    p.add_argument(
+        "--actuator",
+        type=Path,
+        metavar="FILE",
+        help="design on this actuator model (afm-actuator/1, e.g. from afm identify) instead of the spec's",
+    )
     p.add_argument("--out", type=Path, help="write the design document (JSON) here")
     p.add_argument("--report", type=Path, metavar="DIR", help="write PNG figures (pole maps, step responses)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -35,9 +41,12 @@ def register(sub) -> None:
 def run_design_cmd(args) -> int:
     from afm.design import load_preset, load_spec, run_design, save_design
     from afm.design.report import write_report
+    from afm.design.spec import on_actuator_file
 
     check_output_file(args.out)
     spec = load_preset(args.preset) if args.preset else load_spec(args.spec)
+    if args.actuator is not None:
+        spec = on_actuator_file(spec, args.actuator)
     t0 = time.perf_counter()
     doc = run_design(spec, progress=ProgressPrinter(args.quiet))
     elapsed = time.perf_counter() - t0

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from afm.documents import read_json, validate_document
 from afm.errors import SpecError
-from afm_shared.schemas import DesignSpec
+from afm_shared.schemas import DesignSpec, ModelRef
 
 
 def preset_names() -> list[str]:
@@ -33,6 +33,36 @@ def load_spec(path: str | Path) -> DesignSpec:
         # a model file named by a spec file is found beside it, wherever the command runs
         spec = spec.model_copy(update={"actuator_file": str(p.parent / spec.actuator_file)})
     return spec
+
+
+def on_actuator_file(spec: DesignSpec, path: str | Path) -> DesignSpec:
+    """``spec`` designing on the actuator model file ``path`` instead of its own model.
+
+    The way from an identified stage to its controllers (``afm identify``
+    writes the file, ``afm design --actuator FILE`` designs on it); the file
+    is validated here, so a bad one is refused before any synthesis. Both
+    controllers take the file's nominal model (the paper's choice, Section
+    IV: the stiffest stage, the softest gain, the longest delay of the box),
+    the rest of the spec (specifications, searches, compensators) is kept.
+
+    Raises
+    ------
+    ModelFileError
+        The file is missing, not JSON, or not a consistent ``afm-actuator/1``
+        model; the message names the offending field.
+    """
+    from afm.model.actuator import load_actuator
+
+    nominal = ModelRef.model_validate(load_actuator(path).nominal.model_dump())
+    return spec.model_copy(
+        update={
+            "actuator_file": str(path),
+            "actuator_name": None,
+            "actuator_model": None,
+            "c1": spec.c1.model_copy(update={"nominal": nominal}),
+            "c2": spec.c2.model_copy(update={"nominal": nominal}),
+        }
+    )
 
 
 def parse_spec(raw: object, source: str = "spec") -> DesignSpec:

@@ -1,0 +1,89 @@
+"""From a stage's records to controllers that meet the paper's specs on that stage: identify, design, verify.
+
+The stage is the hidden one of the emulator tests (``tests/hidden_stage.py``:
+every resonance 1.2 x the bundled, a gain box of 18-26 nm/V, a 0.1 ms delay).
+Its records come from the truth (``truth.py``); ``afm identify`` and ``afm
+design --actuator`` see only the records and the file the first wrote. The
+verdict is taken on the truth's own models, not on the identified box.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from afm.design import load_design, load_preset
+from afm.design.build import analyse
+from afm.design.document import controller_from_doc
+from afm.model.actuator import load_actuator
+from afm.model.plant import ModelSet, actuator_model
+from tests.hidden_stage import FREQ_FACTOR, HIDDEN_BOX, HIDDEN_DELAY_S, hidden_actuator
+
+from .truth import HiddenActuator, dynamics_record, hysteresis_record
+
+pytestmark = pytest.mark.slow
+
+BUNDLED = load_actuator()
+STAGE = HiddenActuator(
+    tuple(a.fundamental_hz * FREQ_FACTOR for a in BUNDLED.actuators),
+    tuple(m.frequency_ratio for m in BUNDLED.modes),
+    tuple(m.damping_ratio for m in BUNDLED.modes),
+    tuple(m.participation for m in BUNDLED.modes),
+    HIDDEN_BOX[0],
+    HIDDEN_BOX[1],
+    HIDDEN_DELAY_S,
+)
+
+
+def afm(*args: str, cwd) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "afm.cli", *args], capture_output=True, text=True, timeout=600, cwd=cwd
+    )
+
+
+def truth_models(folder) -> ModelSet:
+    """The hidden stage's models: each of its stages at five gains of its box, at its one true delay."""
+    params = load_actuator(hidden_actuator(folder))
+    models = [
+        actuator_model(params, a.fundamental_hz, k, HIDDEN_DELAY_S, actuator=i + 1)
+        for i, a in enumerate(params.actuators)
+        for k in np.linspace(*HIDDEN_BOX, 5)
+    ]
+    return ModelSet.of(models)
+
+
+def test_a_design_on_the_identified_stage_meets_the_papers_specs_on_the_true_stage(tmp_path):
+    records = []
+    for i in range(len(STAGE.fundamentals_hz)):
+        records.append(str(dynamics_record(tmp_path / f"dynamics-{i}.csv", STAGE, i, seed=11 + i)))
+        records.append(str(hysteresis_record(tmp_path / f"hysteresis-{i}.csv", STAGE, i, seed=21 + i)))
+    r = afm("identify", "--from", *records, "--out", "identified.json", cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    identified = load_actuator(tmp_path / "identified.json")
+    r = afm(
+        "design", "--preset", "paper", "--actuator", "identified.json", "--out", "design.json", "--quiet", cwd=tmp_path
+    )
+    print(r.stdout)
+    assert r.returncode == 0, r.stdout + r.stderr  # 0: c1 and c2 meet every spec on the identified box
+
+    doc = load_design(tmp_path / "design.json")
+    assert doc.actuator == identified  # designed on what was identified
+    for name in ("c1", "c2"):
+        nominal = getattr(doc, name).nominal
+        assert (nominal.static_gain_m_per_v, nominal.delay_s) == (
+            identified.nominal.static_gain_m_per_v,
+            identified.nominal.delay_s,
+        )
+
+    spec = load_preset("paper")
+    truth = truth_models(tmp_path)
+    dt = 1.0 / spec.implementation.sample_rate_hz
+    for name in ("c1", "c2"):
+        _, check, _ = analyse(
+            truth, controller_from_doc(getattr(doc, name)), getattr(spec, name).specs, spec.analysis_steps, dt
+        )
+        failing = [(truth[i].label(), check.reasons[i]) for i in np.flatnonzero(~check.passes)]
+        assert not failing, f"{name} misses the paper's specs on the true stage: {failing}"

@@ -9,6 +9,7 @@ verdict is taken on the truth's own models, not on the identified box.
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 
@@ -17,7 +18,7 @@ import pytest
 
 from afm.design import load_design, load_preset
 from afm.design.build import analyse
-from afm.design.document import controller_from_doc
+from afm.design.document import controller_from_doc, default_design_path
 from afm.model.actuator import load_actuator
 from afm.model.plant import ModelSet, actuator_model
 from tests.hidden_stage import FREQ_FACTOR, HIDDEN_BOX, HIDDEN_DELAY_S, hidden_actuator
@@ -87,3 +88,22 @@ def test_a_design_on_the_identified_stage_meets_the_papers_specs_on_the_true_sta
         )
         failing = [(truth[i].label(), check.reasons[i]) for i in np.flatnonzero(~check.passes)]
         assert not failing, f"{name} misses the paper's specs on the true stage: {failing}"
+
+    # the designed loops closed on the records' measured responses: as robust as the model says, on every stage
+    r = afm("validate", "design.json", "--from", *records, "--out", "validation.json", cwd=tmp_path)
+    print(r.stdout)
+    assert r.returncode == 0, r.stdout + r.stderr
+    loops = json.loads((tmp_path / "validation.json").read_text())["loops"]
+    assert [(x["stage"], x["controller"]) for x in loops] == [
+        (f"stage {i}", c) for i in range(1, len(STAGE.fundamentals_hz) + 1) for c in ("c1", "c2")
+    ]
+    for x in loops:
+        assert x["measured_distance"] > 0.2, x  # |S| below 14 dB over the measured band
+        assert abs(x["measured_distance"] - x["model_distance"]) < 0.05, x  # the model explains the loop
+        assert not x["overstated"], x
+
+
+def test_validation_needs_a_dynamics_record_and_says_so(tmp_path):
+    hysteresis = hysteresis_record(tmp_path / "hysteresis.csv", STAGE, 0, seed=1)
+    r = afm("validate", str(default_design_path()), "--from", str(hysteresis), cwd=tmp_path)
+    assert r.returncode == 2 and "no dynamics record" in r.stderr and "Traceback" not in r.stderr, r.stderr

@@ -25,6 +25,18 @@ def register(sub) -> None:
     p.add_argument("--report", type=Path, metavar="DIR", help="write the evidence: evidence.json and PNG figures")
     p.set_defaults(run=run_identify)
 
+    v = sub.add_parser(
+        "validate",
+        help="close a design's loops on the measured responses of identification records",
+        description="For each dynamics record (afm-record-csv/1) and each of the design's controllers c1 and c2: the "
+        "smallest distance of the loop from -1 over the record's measured band, on the measured response and on the "
+        "fitted model. A measured distance well below the model's says the model overstates the robustness.",
+    )
+    v.add_argument("design", type=Path, help="design document (from afm design)")
+    v.add_argument("--from", dest="records", type=Path, nargs="+", required=True, metavar="CSV", help="records")
+    v.add_argument("--out", type=Path, help="write the comparison (JSON) here")
+    v.set_defaults(run=run_validate)
+
 
 def run_identify(args) -> int:
     from afm.identification import identify, read_records
@@ -53,4 +65,25 @@ def run_identify(args) -> int:
         write_report(result, args.report)
         print(f"evidence: {args.report / 'evidence.json'} and figures")
     print(f"wrote {args.out}")
+    return 0
+
+
+def run_validate(args) -> int:
+    import dataclasses
+
+    from afm.design import load_design
+    from afm.design.document import controller_from_doc
+    from afm.identification import read_records
+    from afm.identification.validation import validate_on_records
+
+    check_output_file(args.out)
+    doc = load_design(args.design)
+    records = read_records(args.records)
+    checks = validate_on_records({n: controller_from_doc(getattr(doc, n)) for n in ("c1", "c2")}, records)
+    for c in checks:
+        print(c.line())
+    if args.out is not None:
+        rows = [dataclasses.asdict(c) | {"overstated": c.overstated} for c in checks]
+        args.out.write_text(json.dumps({"design": doc.name, "loops": rows}, indent=2) + "\n")
+        print(f"wrote {args.out}")
     return 0

@@ -438,7 +438,7 @@ class _Session(Connection):
         ring = loop.telemetry
         if self._cursor is None:
             self._cursor = ring.head
-        lag_limit = int(MAX_TELEMETRY_LAG_S * loop.config.sample_rate_hz)
+        lag_limit = int(MAX_TELEMETRY_LAG_S * loop.config.sample_rate_hz * loop.speed)  # wall-clock seconds
         behind = ring.head - self._cursor
         if behind > lag_limit:  # a slow backend: skip to recent samples rather than fall further behind
             skip = behind - lag_limit // 5

@@ -27,6 +27,10 @@ services:
       - operator_token
     volumes:
       - afm-data:/data  # SQLite database: designs, jobs, sweeps, event log
+    # the live loop's thread asks for real-time scheduling (SCHED_RR 1): without this capability it runs at
+    # normal priority and a busy neighbour makes it late (afm/targets/scheduling.py, GET /api/health)
+    cap_add:
+      - SYS_NICE
     ports:
       - "127.0.0.1:8000:8000"
     healthcheck:

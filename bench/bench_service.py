@@ -215,6 +215,14 @@ def main(quick: bool = False) -> dict:
 if __name__ == "__main__":
     if sys.argv[1:2] == ["--serve"]:
         _serve(Path(sys.argv[2]), int(sys.argv[3]))
+    elif sys.argv[1:2] == ["--synthesis"]:  # only the deadline misses during a paper-preset job, 60 s
+        with tempfile.TemporaryDirectory() as d:
+            backend = Backend(Path(d))
+            try:
+                time.sleep(2.0)
+                print(json.dumps(misses_during_synthesis(backend, 60.0) | {"health": backend.health()}, indent=1))
+            finally:
+                backend.stop()
     elif sys.argv[1:2] == ["--scaling"]:
         print(json.dumps([r for enc in ("json", "binary") for r in scaling(SCALING_CLIENTS, 8.0, enc)], indent=1))
     else:

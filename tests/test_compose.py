@@ -81,6 +81,11 @@ def test_two_services_each_built_from_its_own_dockerfile_with_shared_in_the_cont
         assert health["test"][0] == "CMD" and {"interval", "timeout", "retries"} <= health.keys()
 
 
+def test_the_backend_may_schedule_its_loop_real_time(compose):
+    assert compose["services"]["backend"]["cap_add"] == ["SYS_NICE"]  # afm/targets/scheduling.py
+    assert "cap_add" not in compose["services"]["frontend"]
+
+
 def test_the_data_lives_in_a_named_volume(compose):
     backend = compose["services"]["backend"]
     mounts = [v.split(":") for v in backend["volumes"]]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 
@@ -25,6 +26,7 @@ def test_the_pid_tuning_runs_off_the_loop_thread_and_the_loop_advances_meanwhile
     def slow_tune(*args):
         # the real tuning, made slower: the loop's own time must go on while it runs
         seen["thread"] = threading.current_thread().name
+        seen["policy"] = os.sched_getscheduler(0)  # started by a real-time loop thread, it must not inherit that
         seen["loop_t0"] = target.state().time_s
         time.sleep(SLOW_S)
         seen["loop_t1"] = target.state().time_s
@@ -40,6 +42,7 @@ def test_the_pid_tuning_runs_off_the_loop_thread_and_the_loop_advances_meanwhile
             assert time.monotonic() < deadline, f"no tuning in 120 s; mode {target.state().mode}"
             time.sleep(0.05)
         assert seen["thread"].startswith("afm-sim-tuning"), seen["thread"]
+        assert seen["policy"] == os.SCHED_OTHER, seen
         # a loop that waited on the tuning would not have moved at all in those 0.5 s of wall time
         assert seen["loop_t1"] - seen["loop_t0"] > 0.2 * SLOW_S, seen
         assert target.state().mode == "in_contact_region"

@@ -40,9 +40,13 @@ from afm.simulation import kernel as kn
 from afm.simulation.config import SimConfig, load_sim_config
 from afm.simulation.engine import SimulationDiverged, Simulator
 from afm.targets.base import CommandRefused, LoopStats, SweepSink, TelemetryRing, safe_setpoint_range
+from afm.targets.scheduling import normal_scheduling, request_real_time
 from afm_shared.schemas import CONTROLLER_CODES, DesignDocument, LoopState, SafetyLimits, SweepRequest, SwitchInfo
 
 log = logging.getLogger("afm.targets.sim")
+
+#: shortest sleep of the loop thread at each tick, even when behind: a real-time thread must never spin
+MIN_SLEEP_S = 1e-4
 
 
 def telemetry_rows(rows: np.ndarray) -> np.ndarray:
@@ -76,6 +80,10 @@ class SimTarget:
     speed : float, optional
         Simulated seconds per wall-clock second (1: real time, the default).
         Deadlines (``tick_s``, ``max_lag_s``) stay in wall-clock time.
+    real_time : bool, optional
+        Ask for real-time scheduling of the loop's thread
+        (:func:`afm.targets.scheduling.request_real_time`); what it got is
+        :attr:`scheduling`, reported by :meth:`health`.
     """
 
     kind = "sim"
@@ -93,10 +101,14 @@ class SimTarget:
         max_lag_s: float = 5e-3,
         ring_capacity: int = 1 << 19,
         speed: float = 1.0,
+        real_time: bool = True,
     ):
         if not (isinstance(speed, (int, float)) and 0 < speed < float("inf")):
             raise ValueError(f"speed must be a positive number of simulated seconds per second, got {speed!r}")
         self.speed = float(speed)
+        self.real_time = real_time
+        self.scheduling = "not started"
+        self.loop_thread_id: int | None = None
         self._adapt, self._protocols = adapt, protocols
         self.adaptation: dict[str, float] = {}
         self.config = config or load_sim_config()
@@ -109,7 +121,8 @@ class SimTarget:
         self._lock = threading.Lock()
         self._misses = 0
         self._worst = 0.0
-        self._background = ThreadPoolExecutor(1, thread_name_prefix="afm-sim-tuning")
+        # started by the loop thread, so it would inherit its real-time policy: the tuning must not compete
+        self._background = ThreadPoolExecutor(1, thread_name_prefix="afm-sim-tuning", initializer=normal_scheduling)
         self._install(design, design_id)
 
     # --- setup ------------------------------------------------------------------------
@@ -155,6 +168,8 @@ class SimTarget:
         # the loop needs the GIL only briefly between chunks; with the default 5 ms switch interval a busy
         # request thread could hold it that long every time
         sys.setswitchinterval(5e-4)
+        self.scheduling = request_real_time() if self.real_time else "normal (not asked)"
+        self.loop_thread_id = threading.get_native_id()
         per_s = self.config.sample_rate_hz * self.speed  # samples per wall-clock second
         t0 = time.monotonic()
         done = 0
@@ -173,8 +188,8 @@ class SimTarget:
                     done = int((now - t0) * per_s)
             self._update_snapshot()
             pause = t0 + done / per_s + self.tick_s - time.monotonic()
-            if pause > 0:
-                time.sleep(min(pause, self.tick_s))
+            # a real-time thread always yields a little: even a machine too slow for the pace keeps its other work
+            time.sleep(min(max(pause, MIN_SLEEP_S), self.tick_s))
 
     def _advance(self, n: int) -> None:
         try:
@@ -547,6 +562,7 @@ class SimTarget:
             "deadline_misses": st.deadline_misses,
             "worst_lateness_s": st.worst_lateness_s,
             "sim_speed": self.speed,
+            "loop_scheduling": self.scheduling,
         }
 
     def model_description(self) -> dict:

@@ -55,6 +55,11 @@ class HealthResponse(_Msg):
         description="simulated seconds per wall-clock second of the simulated target (1: real time); "
         "None for a hardware target",
     )
+    loop_scheduling: str | None = Field(
+        default=None,
+        description="how the simulated loop's thread is scheduled: 'SCHED_RR priority 1' where the system grants "
+        "real-time scheduling, else 'normal (...)' with the reason; None for a hardware target",
+    )
     uptime_s: float
 
 

@@ -64,6 +64,10 @@ def test_a_design_on_the_identified_stage_meets_the_papers_specs_on_the_true_sta
     r = afm("identify", "--from", *records, "--out", "identified.json", cwd=tmp_path)
     assert r.returncode == 0, r.stdout + r.stderr
     identified = load_actuator(tmp_path / "identified.json")
+    # stage 3 (7.1 kHz) puts its third mode at 37.8 kHz, beyond Nyquist: its fit is left out, and said to be
+    for m, ratio, zeta in zip(identified.modes, STAGE.ratios, STAGE.damping, strict=True):
+        assert abs(m.frequency_ratio / ratio - 1) < 0.03 and abs(m.damping_ratio / zeta - 1) < 0.30, (m, ratio, zeta)
+    assert "stage 3" in r.stdout and "beyond the record's excited band" in r.stdout, r.stdout
     r = afm(
         "design", "--preset", "paper", "--actuator", "identified.json", "--out", "design.json", "--quiet", cwd=tmp_path
     )

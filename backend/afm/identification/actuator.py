@@ -6,7 +6,13 @@ actuators of one reference, the hysteresis' slopes and the encoder delay):
 - ``actuators``: one entry per stage, its fundamental the mean of its
   dynamics records;
 - ``modes``: frequency ratios, damping ratios and participations, the mean
-  over the stages (their spread is in the evidence);
+  over the stages' fits that agree (their spread is in the evidence). Stages
+  of one reference share their mode pattern: a fit whose mode lies more than
+  :data:`MODE_RATIO_TOLERANCE` from the stages' median ratio, or a mode the
+  median ratio puts beyond the record's excited band, is not used and a note
+  says so (a 3-mode fit of a record that sees only two modes places its third
+  where the missing one's in-band tail fits best: confident and wrong); a
+  mode no fit supports is an error;
 - ``static_gain_m_per_v``: the smallest and largest local slope of the
   hysteresis records (the multilinear curve's pieces bound the gain); with
   no hysteresis record, the small-signal gains of the dynamics records, and
@@ -29,6 +35,9 @@ from afm.identification.dynamics import DynamicsFit, fit_dynamics
 from afm.identification.hysteresis import HysteresisFit, fit_hysteresis
 from afm.identification.records import IdentificationError, Record
 from afm.model.actuator import ACTUATOR_FORMAT, ActuatorFile, parse_actuator
+
+#: a fitted mode ratio this far (relative) from the stages' median is another mode, or none: not used
+MODE_RATIO_TOLERANCE = 0.1
 
 
 @dataclass(frozen=True)
@@ -96,7 +105,10 @@ def identify(records: list[Record], base: ActuatorFile, *, n_modes: int = 3, nam
     ratios = np.array([[m.frequency_hz / d.fundamental_hz for m in d.modes] for d in dyn])
     damping = np.array([[m.damping_ratio for m in d.modes] for d in dyn])
     part = np.array([[m.participation for m in d.modes] for d in dyn])
-    part_mean = part.mean(axis=0)
+    used = _agreeing_modes(dyn, ratios, notes)
+    ratio_mean = np.array([ratios[used[:, i], i].mean() for i in range(n_modes)])
+    damping_mean = np.array([damping[used[:, i], i].mean() for i in range(n_modes)])
+    part_mean = np.array([part[used[:, i], i].mean() for i in range(n_modes)])
     part_mean /= part_mean.sum()
     if hys:
         g_min = min(h.slope_min_m_per_v for h in hys)
@@ -122,8 +134,8 @@ def identify(records: list[Record], base: ActuatorFile, *, n_modes: int = 3, nam
         "actuators": [{"name": s, "fundamental_hz": fundamentals[s]} for s in stages],
         "modes": [
             {
-                "frequency_ratio": 1.0 if i == 0 else float(ratios[:, i].mean()),
-                "damping_ratio": float(damping[:, i].mean()),
+                "frequency_ratio": 1.0 if i == 0 else float(ratio_mean[i]),
+                "damping_ratio": float(damping_mean[i]),
                 "participation": float(part_mean[i]),
             }
             for i in range(n_modes)
@@ -141,3 +153,38 @@ def identify(records: list[Record], base: ActuatorFile, *, n_modes: int = 3, nam
     # the participations sum to 1 only to rounding: the schema checks to 1e-6
     raw["modes"][-1]["participation"] = 1.0 - sum(m["participation"] for m in raw["modes"][:-1])
     return Identification(parse_actuator(raw, source="the identified model"), dyn, hys, notes)
+
+
+def _agreeing_modes(dyn: list[DynamicsFit], ratios: np.ndarray, notes: list[str]) -> np.ndarray:
+    """Which fit supports which mode (records x modes, bool); says in ``notes`` what is left out and why.
+
+    Raises
+    ------
+    IdentificationError
+        A mode that no record supports.
+    """
+    median = np.median(ratios, axis=0)
+    used = np.ones(ratios.shape, bool)
+    for k, d in enumerate(dyn):
+        top = d.response.band_hz[1]
+        for i in range(1, ratios.shape[1]):
+            expected_hz = median[i] * d.fundamental_hz
+            if expected_hz > top:
+                used[k, i] = False
+                notes.append(
+                    f"{d.stage} ({d.record}): mode {i + 1} is expected at {expected_hz:.0f} Hz "
+                    f"({median[i]:.2f} x {d.fundamental_hz:.0f} Hz), beyond the record's excited band "
+                    f"(up to {top:.0f} Hz): its fit is not used"
+                )
+            elif abs(ratios[k, i] / median[i] - 1) > MODE_RATIO_TOLERANCE:
+                used[k, i] = False
+                notes.append(
+                    f"{d.stage} ({d.record}): mode {i + 1} fitted at ratio {ratios[k, i]:.2f}, the stages' median "
+                    f"is {median[i]:.2f}: another mode or none, not used"
+                )
+    for i in np.flatnonzero(~used.any(axis=0)):
+        raise IdentificationError(
+            f"mode {i + 1} is not identifiable from these records: no fit agrees with the stages' median ratio "
+            f"{median[i]:.2f} inside its band (the notes: {'; '.join(notes)})"
+        )
+    return used

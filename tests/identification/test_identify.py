@@ -6,6 +6,7 @@ gain range within 5 %, delay within 20 us, damping within 30 %.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 import subprocess
@@ -130,6 +131,17 @@ def test_a_mode_beyond_the_excited_band_is_named_not_guessed(tmp_path):
     two = identify([read_record(p)], load_actuator(), n_modes=2)  # what the band shows can be fitted
     assert abs(two.actuator.actuators[0].fundamental_hz / 5000.0 - 1) < 0.03
     assert "no hysteresis record" in two.notes[0]
+
+
+def test_stages_whose_modes_disagree_give_no_model(tmp_path):
+    # two stages of different references (mode 2 at 2.4 x and at 3.1 x their fundamentals) passed off as one:
+    # each fit is good, together they do not say where mode 2 is
+    a, b = HIDDEN["three stages, 2.6-3.6 kHz"], HIDDEN["two stages, 1.8-2.1 kHz"]
+    records = [read_record(dynamics_record(tmp_path / "a.csv", a, 0, seed=3))]
+    other = read_record(dynamics_record(tmp_path / "b.csv", b, 0, seed=4))
+    records.append(dataclasses.replace(other, stage="stage 2"))
+    with pytest.raises(IdentificationError, match=r"mode 2 is not identifiable from these records.*median ratio 2\.75"):
+        identify(records, load_actuator())
 
 
 def test_a_saturated_record_is_refused_naming_the_limit(tmp_path):

@@ -156,6 +156,26 @@ def test_a_spec_with_the_model_inline_or_by_name_is_designed(api, how):
     assert doc["actuator"]["name"] == model["name"]
 
 
+def test_a_spec_without_nominals_designs_on_the_models_own(api):
+    # an identified stage of two actuators: the preset's nominal (actuator 3) does not exist in it
+    model = json.loads(default_actuator_path().read_text())
+    model["name"], model["actuators"] = "two stages", model["actuators"][:2]
+    model["nominal"] = {"actuator": 1, "static_gain_m_per_v": 2e-8, "delay_s": 1e-4}
+    r = api.post("/api/designs", json={"spec": _spec_with(actuator_model=model)})
+    assert r.status_code == 422 and r.json()["message"].startswith("body.spec.c1.nominal: actuator 3 does not exist")
+    spec = _spec_with(actuator_model=model)
+    for name in ("c1", "c2"):
+        del spec[name]["nominal"]  # no nominal: the model's own
+    r = api.post("/api/designs", json={"spec": spec})
+    assert r.status_code == 202, r.text
+    job = wait_job(api, r.json()["job_id"])[-1]
+    assert job["state"] == "done", job
+    doc = api.get(f"/api/designs/{job['result_id']}").json()
+    for name in ("c1", "c2"):
+        nominal = doc[name]["nominal"]
+        assert (nominal["actuator"], nominal["static_gain_m_per_v"], nominal["delay_s"]) == (1, 2e-8, 1e-4), nominal
+
+
 def test_the_command_line_still_reads_model_files_beside_the_spec(tmp_path):
     folder = tmp_path / "specs"
     folder.mkdir()

@@ -89,8 +89,13 @@ def spec_actuator(spec: DesignSpec) -> ActuatorFile:
     return load_actuator(spec.actuator_file)
 
 
-def resolve_model(params: ActuatorFile, ref: ModelRef) -> PlantModel:
-    """The model at an explicit point of the box (a spec's ``nominal`` or block model)."""
+def resolve_model(params: ActuatorFile, ref: ModelRef | None) -> PlantModel:
+    """The model at an explicit point of the box (a spec's ``nominal`` or block model).
+
+    ``None`` (a spec that gives no ``nominal``): the model file's own nominal.
+    """
+    if ref is None:
+        ref = ModelRef.model_validate(params.nominal.model_dump())
     if ref.actuator is not None:
         if ref.actuator > len(params.actuators):
             raise SpecError(f"actuator {ref.actuator} does not exist: the model file lists {len(params.actuators)}")

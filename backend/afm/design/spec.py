@@ -8,7 +8,7 @@ from pathlib import Path
 
 from afm.documents import read_json, validate_document
 from afm.errors import SpecError
-from afm_shared.schemas import DesignSpec, ModelRef
+from afm_shared.schemas import DesignSpec
 
 
 def preset_names() -> list[str]:
@@ -53,14 +53,15 @@ def on_actuator_file(spec: DesignSpec, path: str | Path) -> DesignSpec:
     """
     from afm.model.actuator import load_actuator
 
-    nominal = ModelRef.model_validate(load_actuator(path).nominal.model_dump())
+    load_actuator(path)
     return spec.model_copy(
         update={
             "actuator_file": str(path),
             "actuator_name": None,
             "actuator_model": None,
-            "c1": spec.c1.model_copy(update={"nominal": nominal}),
-            "c2": spec.c2.model_copy(update={"nominal": nominal}),
+            # no nominal: the file's own (afm.design.build.resolve_model)
+            "c1": spec.c1.model_copy(update={"nominal": None}),
+            "c2": spec.c2.model_copy(update={"nominal": None}),
         }
     )
 

@@ -207,7 +207,11 @@ class ControllerSpec(_Strict):
     """One position controller: specs, nominal model, iterations, order budget."""
 
     specs: PerformanceSpec
-    nominal: ModelRef
+    nominal: ModelRef | None = Field(
+        default=None,
+        description="the model of the first synthesis; none: the actuator model's own nominal (its 'nominal': "
+        "the paper's choice, the stiffest stage with the softest gain and the longest delay)",
+    )
     blocks: list[ConstraintBlock] = Field(min_length=1)
     max_iterations: int = Field(default=3, ge=1, le=MAX_ITERATIONS)
     max_order: int = Field(default=5, ge=1, le=20)

@@ -122,8 +122,10 @@ class Settings:
         Telemetry WebSocket clients served at once; more are refused with
         HTTP 503 before the upgrade. Chosen so that the live loop keeps real
         time with that many clients at 1 kHz: on 2 cores, with each frame
-        encoded once per rate (``afm.service.fanout``), 16 clients cost the
-        loop 2-6 deadline misses in 8 s (1 idle), 32 clients 36-43 (README).
+        encoded once per rate (``afm.service.fanout``) and the loop's thread
+        at real-time priority, 16 clients cost the loop 0 deadline misses in
+        8 s, 32 clients 0-1, 200 clients 2-3 (README, Benchmarks; at normal
+        priority 2-6 for 16 and 36-43 for 32).
         The UI process holds one connection, whatever its number of tabs.
     """
 

@@ -41,8 +41,8 @@ def on_actuator_file(spec: DesignSpec, path: str | Path) -> DesignSpec:
     The way from an identified stage to its controllers (``afm identify``
     writes the file, ``afm design --actuator FILE`` designs on it); the file
     is validated here, so a bad one is refused before any synthesis. Both
-    controllers take the file's nominal model (the paper's choice, Section
-    IV: the stiffest stage, the softest gain, the longest delay of the box),
+    controllers take the file's nominal model (chosen as the paper chose its
+    own: the stiffest stage, the softest gain, the longest delay of the box),
     the rest of the spec (specifications, searches, compensators) is kept.
 
     Raises

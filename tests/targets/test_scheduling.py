@@ -14,6 +14,9 @@ from afm.targets.scheduling import LOOP_PRIORITY
 from afm.targets.sim import SimTarget
 
 PR_CAPBSET_DROP, CAP_SYS_NICE = 24, 23  # <linux/prctl.h>, <linux/capability.h>
+#: looked up here, in the parent: the child between fork and exec must not enter the dynamic loader (another
+#: thread of this process may hold its lock at the fork)
+_prctl = ctypes.CDLL(None, use_errno=True).prctl
 
 
 def _started(target: SimTarget) -> int:
@@ -55,7 +58,7 @@ def test_a_loop_not_asked_to_stays_normal():
 def _without_real_time_permission() -> None:
     """In the child before exec: no real-time rlimit, and (as root) no CAP_SYS_NICE after the exec."""
     resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))
-    ctypes.CDLL(None).prctl(PR_CAPBSET_DROP, CAP_SYS_NICE, 0, 0, 0)  # fails harmlessly when not root
+    _prctl(PR_CAPBSET_DROP, CAP_SYS_NICE, 0, 0, 0)  # fails harmlessly when not root
 
 
 def test_without_the_permission_the_loop_runs_normal_and_says_why():

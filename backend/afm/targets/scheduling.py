@@ -1,10 +1,10 @@
 """Real-time scheduling for the live loop's thread, where the system grants it.
 
 A 1 ms loop on a shared machine is late whenever another busy process holds
-its core when it wakes: measured on the 2-core VM, a CPU-bound process at
-nice 10 (as the design workers run) cost the loop 6 deadline misses in 30 s
-and a paper-preset synthesis job 6-8 in 60 s (worst 7-10 ms late); with the
-loop's thread on ``SCHED_RR`` priority 1, none in either case. The thread
+its core when it wakes: on the 2-core VM a paper-preset synthesis job (its
+worker at nice 10) cost the loop 6-8 deadline misses in 60 s, worst 7-10 ms
+late, and none with the loop's thread on ``SCHED_RR`` priority 1
+(``python bench/bench_service.py --synthesis``, README). The thread
 sleeps at every tick and never spins (:class:`afm.targets.sim.SimTarget`),
 so it takes from the other threads only the CPU it computes with; Linux also
 keeps 5 % of every period for normal threads (``sched_rt_runtime_us``).

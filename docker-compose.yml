@@ -28,7 +28,7 @@ services:
     volumes:
       - afm-data:/data  # SQLite database: designs, jobs, sweeps, event log
     # the live loop's thread asks for real-time scheduling (SCHED_RR 1): without this capability it runs at
-    # normal priority and a busy neighbour makes it late (afm/targets/scheduling.py, GET /api/health)
+    # normal priority and a busy neighbour makes it late (afm/realtime.py, GET /api/health)
     cap_add:
       - SYS_NICE
     ports:

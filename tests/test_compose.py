@@ -82,7 +82,7 @@ def test_two_services_each_built_from_its_own_dockerfile_with_shared_in_the_cont
 
 
 def test_the_backend_may_schedule_its_loop_real_time(compose):
-    assert compose["services"]["backend"]["cap_add"] == ["SYS_NICE"]  # afm/targets/scheduling.py
+    assert compose["services"]["backend"]["cap_add"] == ["SYS_NICE"]  # afm/realtime.py
     assert "cap_add" not in compose["services"]["frontend"]
 
 

@@ -5,15 +5,19 @@ probes, simulation settings, design specs and documents, protocols) is JSON
 validated by a pydantic model. :func:`read_json` turns a missing, unreadable
 or malformed file into the caller's domain error with the file's name;
 :func:`validate_document` turns a wrong shape into one line per problem, each
-naming its field.
+naming its field. :func:`plain_data` is the way back out: what the product
+writes (JSON in the store, msgpack on the wire) as plain data.
 """
 
 from __future__ import annotations
 
 import json
+import math
+from collections.abc import Callable
 from pathlib import Path
-from typing import TypeVar
+from typing import Any, TypeVar
 
+import numpy as np
 from pydantic import BaseModel, ValidationError
 
 from afm.errors import AFMError
@@ -74,3 +78,28 @@ def validate_document(raw: object, model: type[M], error: type[AFMError], source
         return model.model_validate(raw)
     except ValidationError as exc:
         raise error(f"{source}: {format_validation_error(exc)}") from None
+
+
+def plain_data(value: Any, *, unknown: Callable[[Any], Any] | None = None, max_depth: int = 64) -> Any:
+    """``value`` as plain data for JSON or msgpack: numpy arrays and scalars converted, non-finite floats None.
+
+    Mappings become dicts with string keys, sequences lists. ``unknown``
+    converts any other object (default: kept, for the encoder to refuse);
+    nesting deeper than ``max_depth`` raises ValueError (a hostile or cyclic structure).
+
+    >>> plain_data({"a": np.float64("nan"), 1: (np.arange(2), np.int64(3), None)})
+    {'a': None, '1': [[0, 1], 3, None]}
+    """
+    if max_depth < 0:
+        raise ValueError("data nested too deeply")
+    if isinstance(value, np.ndarray | np.generic):
+        value = value.tolist() if isinstance(value, np.ndarray) else value.item()
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if value is None or isinstance(value, bool | int | str):
+        return value
+    if isinstance(value, dict):
+        return {str(k): plain_data(v, unknown=unknown, max_depth=max_depth - 1) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [plain_data(v, unknown=unknown, max_depth=max_depth - 1) for v in value]
+    return value if unknown is None else unknown(value)

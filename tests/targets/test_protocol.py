@@ -17,7 +17,6 @@ from pydantic import ValidationError
 from afm.design import load_design
 from afm.simulation.engine import Simulator
 from afm.targets.base import TELEMETRY_COLUMNS
-from afm.targets.emulator import relative_difference
 from afm.targets.remote import build_upload
 from afm.targets.wire import (
     HEADER,
@@ -139,7 +138,7 @@ def test_the_upload_is_the_simulators_own_discretisation(design, upload):
     """What the backend uploads is what the simulator would run at that rate (no mismatch to report)."""
     sim = Simulator(design)
     for mine in sim.discrete:
-        assert relative_difference(mine, upload.controllers[mine.name].discrete()) == 0.0
+        assert mine.relative_difference(upload.controllers[mine.name].discrete()) == 0.0
     frame = encode(upload)
     assert len(frame) < MAX_FRAME_BYTES
     back = parse(decode(frame[4:]), TO_TARGET)

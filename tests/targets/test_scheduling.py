@@ -10,7 +10,7 @@ import sys
 import time
 
 from afm.design import load_design
-from afm.targets.scheduling import LOOP_PRIORITY
+from afm.realtime import LOOP_PRIORITY
 from afm.targets.sim import SimTarget
 
 PR_CAPBSET_DROP, CAP_SYS_NICE = 24, 23  # <linux/prctl.h>, <linux/capability.h>

@@ -8,8 +8,8 @@ import time
 
 import pytest
 
-import afm.protocols.supervisor as supervisor_module
 from afm.design import load_design
+from afm.protocols import tuning
 from afm.targets.sim import SimTarget
 from tests.service.conftest import SIM_SPEED
 
@@ -19,7 +19,7 @@ SLOW_S = 0.5
 
 def test_the_pid_tuning_runs_off_the_loop_thread_and_the_loop_advances_meanwhile(monkeypatch):
     target = SimTarget(load_design(), "paper-default", speed=SIM_SPEED)
-    real_tune = supervisor_module._tune
+    real_tune = tuning.tune_on_curve
     seen: dict = {}
     events: list[dict] = []
 
@@ -32,7 +32,7 @@ def test_the_pid_tuning_runs_off_the_loop_thread_and_the_loop_advances_meanwhile
         seen["loop_t1"] = target.state().time_s
         return real_tune(*args)
 
-    monkeypatch.setattr(supervisor_module, "_tune", slow_tune)
+    monkeypatch.setattr(tuning, "tune_on_curve", slow_tune)
     target.subscribe(events.append)
     target.start()
     try:

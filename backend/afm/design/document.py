@@ -21,7 +21,10 @@ def default_design_path() -> Path:
     return Path(str(resources.files("afm") / "data" / "designs" / "paper.json"))
 
 
-def dumps_design(doc: DesignDocument) -> str:
+def dumps_design(doc: DesignDocument, *, compact: bool = False) -> str:
+    """The document as JSON: indented for a file, or ``compact`` (one line, no spaces: an upload carries it)."""
+    if compact:
+        return json.dumps(doc.model_dump(mode="json"), allow_nan=False, separators=(",", ":"))
     return json.dumps(doc.model_dump(mode="json"), indent=1, allow_nan=False) + "\n"
 
 

@@ -254,6 +254,11 @@ def preset_protocols() -> list[str]:
     return sorted(p.name.removesuffix(".json") for p in folder.iterdir() if p.name.endswith(".json"))
 
 
+def preset_protocol_documents() -> dict[str, dict]:
+    """Every bundled ``afm-protocol/1`` document as data, by name (what a backend uploads to a target)."""
+    return {name: load_protocol(name).model_dump(mode="json") for name in preset_protocols()}
+
+
 def load_protocol(name_or_path: str | Path) -> Protocol:
     """A bundled protocol by name (``protocol-i``, ``protocol-ii``, ``protocol-iii``) or a user's file."""
     s = str(name_or_path)

@@ -23,10 +23,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from afm.errors import AFMError
+from afm.protocols import tuning
 from afm.protocols.loop import (
     C_DF,
-    C_REF,
-    C_Z,
     CRASHED,
     EXITED,
     N_COLS,
@@ -38,54 +37,6 @@ from afm.protocols.loop import (
     SimulationDiverged,
 )
 from afm.protocols.plan import Action, Anchored, Condition, ExitRule, Phase, Protocol, Reference
-
-
-def _tune(design, data: np.ndarray, setpoint_hz: float, pll_time_constant_s: float) -> dict:
-    """PID gains for the local slope at ``setpoint_hz`` of recorded rows, the PLL's lag in the model.
-
-    Returns the scalars of the tuning and, under ``"schedule"``, the
-    :class:`~afm.synthesis.pid.SlopeSchedule` of the measured curve (the
-    slope at every setpoint, for the retune when the setpoint changes).
-    Tens of ms of python-control: off the real-time thread in live use.
-    """
-    import time
-
-    from afm.design.document import controller_from_doc, model_from_doc
-    from afm.protocols.sweep import piecewise_slopes
-    from afm.synthesis.pid import SlopeSchedule, local_slope, tune_force_pid
-
-    t0 = time.perf_counter()
-    # the curve as the force PID sees it: from its output (controller 2's reference) to the measured Delta-f
-    z, df = data[:, C_REF], data[:, C_DF]
-    slope = local_slope(z, df, setpoint_hz)
-    fp = design.spec.force_pid
-    pid = tune_force_pid(
-        controller_from_doc(design.c2),
-        model_from_doc(design.c2.nominal),
-        slope,
-        pll_time_constant_s=pll_time_constant_s,
-        response_time_target_s=fp.response_time_target_s,
-        response_time_min_s=fp.response_time_min_s,
-        phase_margin_deg=fp.phase_margin_deg,
-    )
-    schedule = SlopeSchedule.from_curve(z, df, pid)
-    return {
-        "kp_m_per_hz": pid.kp_m_per_hz,
-        "ki_m_per_hz_s": pid.ki_m_per_hz_s,
-        "slope_hz_per_m": slope,
-        "setpoint_hz": float(setpoint_hz),
-        "max_slope_hz_per_m": piecewise_slopes(data[:, C_Z], df).max_slope_hz_per_m,
-        "pll_time_constant_s": float(pll_time_constant_s),
-        "phase_margin_deg": pid.phase_margin_deg,
-        "response_time_s": pid.response_time_s,
-        "tuning_time_s": time.perf_counter() - t0,
-        "schedule": schedule,
-    }
-
-
-def _pid_scalars(pid: dict) -> dict:
-    return {k: v for k, v in pid.items() if k != "schedule"}
-
 
 #: how long the retracted state must hold before the safety rules re-arm (s): the PLL's output shows the Delta-f
 #: that tripped for three time constants (17.5 ms each) after the tip has left; re-armed earlier, the rules trip
@@ -376,9 +327,9 @@ class Supervisor:
             setpoint = force[0]
         args = (self.sim.design, data, setpoint, self.sim.probe.pll_time_constant_s)
         if self.background is None:
-            self._apply_pid(_tune(*args))
+            self._apply_pid(tuning.tune_on_curve(*args))
         else:
-            self._pid_future = self.background.submit(_tune, *args)
+            self._pid_future = self.background.submit(tuning.tune_on_curve, *args)
 
     def apply_finished_tuning(self) -> None:
         """Apply a tuning that finished in the background (a no-op while none is pending or it still runs).

@@ -32,6 +32,7 @@ from __future__ import annotations
 import datetime as _dt
 import io
 import math
+import typing
 from dataclasses import dataclass
 
 import numpy as np
@@ -154,6 +155,51 @@ def sweep_protocol(req: SweepRequest, center_m: float, current_ref_m: float) -> 
             ),
         ],
     )
+
+
+class SweepSink(typing.Protocol):
+    """Where a sweep's samples go as they are recorded (the store commits each block)."""
+
+    def block(self, columns: dict[str, np.ndarray]) -> None: ...
+
+    def done(self, state: str, message: str, summary: dict) -> None: ...
+
+
+class SweepStream:
+    """A live sweep's samples streamed into ``sink``, block by block as the loop runs the plan's sine.
+
+    The samples on the record's grid (global sample index a multiple of the
+    step) are kept; the branch comes from the sine's phase, not from the
+    reference's gradient, so that a block boundary never changes a sample's branch.
+    """
+
+    def __init__(self, sweep_id: str, sink: SweepSink, req: SweepRequest, sample_rate_hz: float):
+        from afm.simulation import kernel as kn
+
+        self.sweep_id, self.sink, self.req = sweep_id, sink, req
+        self.n_samples = 0
+        self._fs, self._step = sample_rate_hz, max(1, round(sample_rate_hz / req.record_rate_hz))
+        self._cols = (kn.C_T, kn.C_REF, kn.C_Z, kn.C_DF, kn.C_U)
+        self._t0: float | None = None
+
+    def block(self, rows: np.ndarray) -> None:
+        """Kernel records of the sweep's sine."""
+        c_t, c_ref, c_z, c_df, c_u = self._cols
+        rows = rows[np.round(rows[:, c_t] * self._fs).astype(np.int64) % self._step == 0]
+        if not rows.size:
+            return
+        t = rows[:, c_t]
+        if self._t0 is None:
+            self._t0 = float(t[0])
+        w = self.req.omega_rad_s
+        # the sweep's sine starts at its bottom (phase -pi/2): it rises while cos(omega t - pi/2) >= 0
+        rising = np.cos(w * (t - self._t0) - np.pi / 2) >= 0
+        self.sink.block({
+            "time_s": t, "z_ref_m": rows[:, c_ref], "z_m": rows[:, c_z], "delta_f_hz": rows[:, c_df],
+            "u_v": rows[:, c_u], "branch": np.where(rising, APPROACH, RETRACT),
+            "cycle": cycles(np.concatenate([[self._t0], t]), w)[1:],
+        })  # fmt: skip
+        self.n_samples += rows.shape[0]
 
 
 def branches(t: np.ndarray, z_ref: np.ndarray) -> np.ndarray:

@@ -166,7 +166,7 @@ def make_target(settings: Settings, store: Store):
         return SimTarget(doc, design_id, load_sim_config(settings.sim_file), speed=settings.sim_speed)
     from afm.targets.remote import RemoteTarget
 
-    return RemoteTarget(spec.address, doc, design_id)
+    return RemoteTarget(spec.host, spec.port, doc, design_id)
 
 
 def _ensure_bundled_design(store: Store) -> None:

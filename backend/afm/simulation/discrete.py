@@ -91,6 +91,27 @@ class DiscreteController:
     ki: float
     integrator: int
 
+    def relative_difference(self, other: DiscreteController) -> float:
+        """Largest relative difference of the matrices and gains from ``other``'s (inf: another order).
+
+        A target compares the controllers it is uploaded with its own discretisation of the design.
+
+        >>> d = DiscreteController("c1", 1, np.eye(1), np.ones((1, 3)), np.eye(2), np.ones((2, 3)), np.ones(1),
+        ...                        0.0, 0.0, 1.0, 1.0, 0)
+        >>> d.relative_difference(d)
+        0.0
+        """
+        if self.order != other.order:
+            return float("inf")
+        worst = 0.0
+        for name in ("Phi_on", "Gam_on", "Phi_off", "Gam_off", "Cc", "Dcy", "Dcr", "ky", "ki"):
+            a = np.asarray(getattr(self, name), dtype=float)
+            b = np.asarray(getattr(other, name), dtype=float)
+            scale = max(float(np.abs(a).max(initial=0.0)), float(np.abs(b).max(initial=0.0)))
+            if scale > 0:
+                worst = max(worst, float(np.abs(a - b).max()) / scale)
+        return worst
+
 
 def discretise_controller(ctl: Controller, comp: Compensator, dt: float) -> DiscreteController:
     n = ctl.order

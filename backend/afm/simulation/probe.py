@@ -338,6 +338,16 @@ class ProbeParams(BaseModel):
         return 1.0 / (2.0 * math.pi * self.output_filter_bandwidth_hz) + 1.0 / (self.resonator_time_constant_s * wn**2)
 
     @property
+    def setpoint_range_hz(self) -> tuple[float, float]:
+        """Force setpoints the loop accepts (Hz): the region a landing characterises, contact threshold to detection.
+
+        Deeper than the contact threshold the landing measured nothing (the force PID is scheduled on that curve),
+        the crash guard holds the tip back (its freeze level is 2 estimate sigmas beyond the threshold) and its trip
+        is near (docs/crash-guard.md): a setpoint there could not be reached, or would retract the tip.
+        """
+        return self.contact_threshold_hz, self.detection_hz
+
+    @property
     def pll_bandwidth_hz(self) -> float:
         """Bandwidth ``1 / (2 pi pll_time_constant_s)`` of the first-order lag with the chain's DC delay, Hz.
 

@@ -17,7 +17,6 @@ from __future__ import annotations
 import errno
 import fcntl
 import json
-import math
 import os
 import sqlite3
 import threading
@@ -26,8 +25,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-import numpy as np
-
+from afm.documents import plain_data
 from afm.errors import AFMError
 
 
@@ -371,20 +369,6 @@ def to_json(value: object, what: str) -> str:
         ``value`` holds something JSON cannot represent (the message names ``what``).
     """
     try:
-        return json.dumps(_plain(value), allow_nan=False, separators=(",", ":"))
+        return json.dumps(plain_data(value), allow_nan=False, separators=(",", ":"))
     except (TypeError, ValueError) as exc:
         raise StoreError(f"{what} cannot be stored as JSON: {exc}") from None
-
-
-def _plain(value: object) -> object:
-    if isinstance(value, np.ndarray):
-        return _plain(value.tolist())
-    if isinstance(value, np.generic):
-        return _plain(value.item())
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    return value

@@ -9,6 +9,7 @@ protocol, as bluesky plans only talk to ``Movable``/``Readable``.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from collections.abc import Callable
@@ -18,21 +19,9 @@ from typing import Protocol
 import numpy as np
 
 from afm.errors import AFMError
+from afm.protocols.sweep import SweepSink
 from afm_shared.schemas import DesignDocument, LoopState, SweepRequest, SwitchInfo
 from afm_shared.schemas.loop import TELEMETRY_COLUMNS
-
-
-def safe_setpoint_range(contact_threshold_hz: float, detection_hz: float) -> tuple[float, float]:
-    """Force setpoints the loop accepts (Hz): the region the landing characterised, contact threshold to detection.
-
-    Deeper than the contact threshold the landing measured nothing (the force PID is scheduled on that curve),
-    the crash guard holds the tip back (its freeze level is 2 estimate sigmas beyond the threshold) and its trip
-    is near (docs/crash-guard.md): a setpoint there could not be reached, or would retract the tip.
-
-    >>> safe_setpoint_range(-0.4, -0.1)
-    (-0.4, -0.1)
-    """
-    return contact_threshold_hz, detection_hz
 
 
 class CommandRefused(AFMError):
@@ -50,13 +39,32 @@ class LoopStats:
     worst_lateness_s: float
     samples: int
 
+    def health(self, online: bool, mode: str) -> dict:
+        """The loop's fields of ``GET /api/health``."""
+        return {"target_online": online, "loop_mode": mode, "loop_rate_hz": self.loop_rate_hz,
+                "deadline_misses": self.deadline_misses, "worst_lateness_s": self.worst_lateness_s}  # fmt: skip
 
-class SweepSink(Protocol):
-    """Where a sweep's samples go as they are recorded (the store commits each block)."""
 
-    def block(self, columns: dict[str, np.ndarray]) -> None: ...
+class EventSource:
+    """The loop's events to any number of subscribers, none of which can stop the loop (or the link)."""
 
-    def done(self, state: str, message: str, summary: dict) -> None: ...
+    def __init__(self) -> None:
+        self._subscribers: list[Callable[[dict], None]] = []
+
+    def subscribe(self, callback: Callable[[dict], None]) -> Callable[[], None]:
+        """Call ``callback(event)`` from the loop's (or the link's) thread for every event; returns the unsubscribe."""
+        self._subscribers.append(callback)
+
+        def unsubscribe() -> None:
+            with contextlib.suppress(ValueError):
+                self._subscribers.remove(callback)
+
+        return unsubscribe
+
+    def _publish(self, ev: dict) -> None:
+        for cb in list(self._subscribers):
+            with contextlib.suppress(Exception):  # a subscriber's failure is its own
+                cb(ev)
 
 
 class Target(Protocol):

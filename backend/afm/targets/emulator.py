@@ -31,6 +31,7 @@ while nobody was connected are replayed after its handshake).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import json
 import logging
@@ -48,52 +49,16 @@ import numpy as np
 
 import afm
 from afm.design import load_design, parse_design
+from afm.documents import plain_data
 from afm.errors import AFMError
 from afm.protocols.plan import Protocol, parse_protocol
 from afm.protocols.plan import ProtocolError as PlanError
 from afm.simulation.config import SimConfig
 from afm.simulation.discrete import DiscreteController
 from afm.simulation.engine import Simulator
+from afm.targets import wire
 from afm.targets.base import TELEMETRY_COLUMNS, CommandRefused
 from afm.targets.sim import SimTarget
-from afm.targets.wire import (
-    CAPABILITIES,
-    HEARTBEAT_S,
-    MAX_FRAME_BYTES,
-    PROTOCOL_VERSION,
-    TO_TARGET,
-    WATCHDOG_S,
-    Ack,
-    BackendHello,
-    Bye,
-    Connection,
-    Error,
-    Event,
-    EventBody,
-    ForcePidUpload,
-    ForceSetpoint,
-    FrameTooLarge,
-    Land,
-    LoopStatsMsg,
-    Ping,
-    Refused,
-    Retract,
-    SafetyUpload,
-    Selector,
-    StartSweep,
-    State,
-    SweepBlock,
-    SweepDone,
-    TargetHello,
-    Telemetry,
-    Upload,
-    WireError,
-    decode,
-    encode,
-    pack_array,
-    parse,
-    read_hello,
-)
 from afm_shared.schemas import SWEEP_RECORDED_COLUMNS, DesignDocument
 
 log = logging.getLogger("afm.emulator")
@@ -128,13 +93,13 @@ class Installed:
     design_id: str
     design: DesignDocument
     controllers: tuple[DiscreteController, DiscreteController]
-    force_pid: ForcePidUpload
-    safety: SafetyUpload
+    force_pid: wire.ForcePidUpload
+    safety: wire.SafetyUpload
     protocols: dict[str, Protocol]
     digest: str
 
 
-def prepare_upload(upload: Upload, sample_rate_hz: float) -> Installed:
+def prepare_upload(upload: wire.Upload, sample_rate_hz: float) -> Installed:
     """Check an upload against this target before the loop is touched.
 
     Raises
@@ -169,27 +134,6 @@ def prepare_upload(upload: Upload, sample_rate_hz: float) -> Installed:
     return Installed(upload.design_id, design, ctl, upload.force_pid, upload.safety, protocols, digest)
 
 
-def relative_difference(mine: DiscreteController, theirs: DiscreteController) -> float:
-    """Largest relative difference between two discretisations of one controller (inf: other order).
-
-    >>> import numpy as np
-    >>> d = DiscreteController("c1", 1, np.eye(1), np.ones((1, 3)), np.eye(2), np.ones((2, 3)), np.ones(1),
-    ...                        0.0, 0.0, 1.0, 1.0, 0)
-    >>> relative_difference(d, d)
-    0.0
-    """
-    if mine.order != theirs.order:
-        return float("inf")
-    worst = 0.0
-    for name in ("Phi_on", "Gam_on", "Phi_off", "Gam_off", "Cc", "Dcy", "Dcr", "ky", "ki"):
-        a = np.asarray(getattr(mine, name), dtype=float)
-        b = np.asarray(getattr(theirs, name), dtype=float)
-        scale = max(float(np.abs(a).max(initial=0.0)), float(np.abs(b).max(initial=0.0)))
-        if scale > 0:
-            worst = max(worst, float(np.abs(a - b).max()) / scale)
-    return worst
-
-
 def apply_upload(sim: Simulator, inst: Installed) -> dict[str, float]:
     """Make ``sim`` run the uploaded controllers, PID and safety limits; returns the differences per controller.
 
@@ -198,7 +142,7 @@ def apply_upload(sim: Simulator, inst: Installed) -> dict[str, float]:
     the uploaded ones are what runs either way (that is the point of the
     upload: a board runs what it was given).
     """
-    report = {d.name: relative_difference(mine, d) for mine, d in zip(sim.discrete, inst.controllers)}
+    report = {d.name: mine.relative_difference(d) for mine, d in zip(sim.discrete, inst.controllers)}
     sim.load_controllers(list(inst.controllers))
     p = inst.force_pid
     sim.pid[:] = (p.kp_m_per_hz, p.ki_m_per_hz_s, p.kd_m_s_per_hz)
@@ -287,20 +231,20 @@ class _SweepForwarder:
         buf, self._buf, self._n = self._buf, [], 0
         sweep_id = self.sweep_id
 
-        def build() -> SweepBlock:  # concatenation and packing in the writer thread, not the loop's
-            cols = {c: pack_array(np.concatenate([b[c] for b in buf])) for c in SWEEP_RECORDED_COLUMNS}
-            return SweepBlock(sweep_id=sweep_id, columns=cols)
+        def build() -> wire.SweepBlock:  # concatenation and packing in the writer thread, not the loop's
+            cols = {c: wire.pack_array(np.concatenate([b[c] for b in buf])) for c in SWEEP_RECORDED_COLUMNS}
+            return wire.SweepBlock(sweep_id=sweep_id, columns=cols)
 
         self.session.outbox.put(build)
 
     def done(self, state: str, message: str, summary: dict) -> None:
         self._flush()
         self.session.outbox.put(
-            SweepDone(sweep_id=self.sweep_id, state=state, message=message[:2000], summary=_plain(summary))
+            wire.SweepDone(sweep_id=self.sweep_id, state=state, message=message[:2000], summary=plain_data(summary))
         )
 
 
-class _Session(Connection):
+class _Session(wire.Connection):
     """One backend connection: handshake, reader, commands and writer threads."""
 
     peer_closed = "the backend closed the connection without 'bye'"
@@ -321,9 +265,9 @@ class _Session(Connection):
         for fn, name in ((self._read_loop, "reader"), (self._write_loop, "writer"), (self._exec_loop, "commands")):
             threading.Thread(target=fn, name=f"afm-emulator-{name}", daemon=True).start()
 
-    def error(self, exc: WireError) -> None:
+    def error(self, exc: wire.WireError) -> None:
         """Tell the backend what was wrong with its frame (reliable queue once established)."""
-        msg = Error(id=exc.request_id, code=exc.code, message=str(exc)[:2000])
+        msg = wire.Error(id=exc.request_id, code=exc.code, message=str(exc)[:2000])
         if self.established:
             self.outbox.put(msg)
         else:
@@ -345,10 +289,10 @@ class _Session(Connection):
 
     def _handshake(self) -> bool:
         try:
-            obj, pipelined = read_hello(self.sock, self.decoder, self.peer)
-            hello = parse(obj, {"hello": BackendHello})
-        except WireError as exc:
-            self.send(Error(id=None, code=exc.code, message=str(exc)[:2000]))
+            obj, pipelined = wire.read_hello(self.sock, self.decoder, self.peer)
+            hello = wire.parse(obj, {"hello": wire.BackendHello})
+        except wire.WireError as exc:
+            self.send(wire.Error(id=None, code=exc.code, message=str(exc)[:2000]))
             log.warning("handshake with %s refused: %s", self.address, exc)
             return False
         except (TimeoutError, OSError) as exc:
@@ -364,28 +308,28 @@ class _Session(Connection):
             self._handle(p)
         return True
 
-    def _too_large(self, exc: FrameTooLarge) -> None:
-        self.send(Error(code=exc.code, message=str(exc)))
+    def _too_large(self, exc: wire.FrameTooLarge) -> None:
+        self.send(wire.Error(code=exc.code, message=str(exc)))
 
     def _handle(self, payload: bytes) -> None:
         try:
-            msg = parse(decode(payload), TO_TARGET)
-        except WireError as exc:
+            msg = wire.parse(wire.decode(payload), wire.TO_TARGET)
+        except wire.WireError as exc:
             self.bad_messages += 1  # past MAX_BAD_MESSAGES the receive loop ends the connection
             log.warning("invalid message from %s: %s", self.address, exc)
             self.error(exc)
             return
-        if isinstance(msg, Ping):
-            self.outbox.put(Ack(id=msg.id, result=self.em.ping_result(msg)))
-        elif isinstance(msg, Bye):
+        if isinstance(msg, wire.Ping):
+            self.outbox.put(wire.Ack(id=msg.id, result=self.em.ping_result(msg)))
+        elif isinstance(msg, wire.Bye):
             self.close("the backend left ('bye')", orderly=True)
-        elif isinstance(msg, BackendHello):
-            self.error(WireError("'hello' was already exchanged on this connection", "handshake"))
+        elif isinstance(msg, wire.BackendHello):
+            self.error(wire.WireError("'hello' was already exchanged on this connection", "handshake"))
         else:
             try:
                 self.commands.put_nowait(msg)
             except queue.Full:
-                self.outbox.put(Refused(id=msg.id, message=f"more than {COMMAND_LIMIT} commands waiting"))
+                self.outbox.put(wire.Refused(id=msg.id, message=f"more than {COMMAND_LIMIT} commands waiting"))
 
     # --- commands ------------------------------------------------------------------------------
     def _exec_loop(self) -> None:
@@ -398,17 +342,17 @@ class _Session(Connection):
                 if not self.alive:
                     continue
                 try:
-                    reply: object = Ack(id=msg.id, result=_plain(self.em.execute(msg, self)))
+                    reply: object = wire.Ack(id=msg.id, result=plain_data(self.em.execute(msg, self)))
                     state = self.em.state_message()
                     if state is not None:  # before the ack: its effect is visible once the ack arrives
                         self.outbox.put(state)
                 except CommandRefused as exc:
-                    reply = Refused(id=msg.id, message=str(exc)[:2000])
+                    reply = wire.Refused(id=msg.id, message=str(exc)[:2000])
                 except TimeoutError:
-                    reply = Refused(id=msg.id, message="the loop did not take the command within its time limit")
+                    reply = wire.Refused(id=msg.id, message="the loop did not take the command within its time limit")
                 except Exception as exc:  # a bug: the backend gets a refusal naming it, the loop goes on
                     log.exception("command %s failed", msg.type)
-                    reply = Refused(id=msg.id, message=f"internal error of the target: {exc}"[:2000])
+                    reply = wire.Refused(id=msg.id, message=f"internal error of the target: {exc}"[:2000])
             self.outbox.put(reply)
 
     # --- writing -------------------------------------------------------------------------------
@@ -451,7 +395,7 @@ class _Session(Connection):
             if not rows.shape[0]:
                 return True
             first = self._cursor - rows.shape[0]
-            if not self.send(Telemetry.of(rows, first, self._dropped)):
+            if not self.send(wire.Telemetry.of(rows, first, self._dropped)):
                 return False
             self._dropped = 0
             if rows.shape[0] < MAX_TELEMETRY_ROWS:
@@ -495,14 +439,14 @@ class Emulator:
         second (1: real time); the link's timing stays in wall-clock time.
     """
 
-    def __init__(self, config: SimConfig, *, watchdog_s: float = WATCHDOG_S, speed: float = 1.0):
+    def __init__(self, config: SimConfig, *, watchdog_s: float = wire.WATCHDOG_S, speed: float = 1.0):
         self.config = config
         self.speed = speed
         self.watchdog_s = watchdog_s
         self.loop: SimTarget | None = None
         self.installed: Installed | None = None  # what the loop runs
         self.session: _Session | None = None
-        self._backlog: deque[Event] = deque(maxlen=BACKLOG_LIMIT)
+        self._backlog: deque[wire.Event] = deque(maxlen=BACKLOG_LIMIT)
         self._lock = threading.RLock()
         self._stop = threading.Event()
         self._listener: socket.socket | None = None
@@ -535,20 +479,13 @@ class Emulator:
             The address cannot be used (busy port, unknown host).
         """
         try:
-            family, kind, proto, _, addr = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0]
-            sock = socket.socket(family, kind, proto)
+            family, _, _, _, addr = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0]
+            # with SO_REUSEADDR (create_server's own on POSIX): a restarted emulator gets its port back at once,
+            # whatever TIME_WAIT the old one left
+            self._listener = socket.create_server(addr, family=family, backlog=4)
         except OSError as exc:
             raise AFMError(f"cannot listen on {host}:{port}: {exc.strerror or exc}") from None
-        try:
-            # a restarted emulator must get its port back at once, whatever TIME_WAIT the old one left
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            sock.bind(addr)
-            sock.listen(4)
-        except OSError as exc:
-            sock.close()
-            raise AFMError(f"cannot listen on {host}:{port}: {exc.strerror or exc}") from None
-        self._listener = sock
-        bound = sock.getsockname()
+        bound = self._listener.getsockname()
         return bound[0], bound[1]
 
     def serve_forever(self) -> None:
@@ -601,10 +538,10 @@ class Emulator:
                 self.session.start()
         if busy:  # one backend at a time: a second one is told why and dropped
             log.warning("refused a second backend from %s", peer)
-            busy_msg = Error(code="busy", message=f"this target already serves a backend ({self.session_peer})")
+            busy_msg = wire.Error(code="busy", message=f"this target already serves a backend ({self.session_peer})")
             with contextlib.suppress(OSError):
                 sock.settimeout(1.0)
-                sock.sendall(encode(busy_msg))
+                sock.sendall(wire.encode(busy_msg))
             sock.close()
 
     @property
@@ -613,38 +550,34 @@ class Emulator:
         return s.address if s is not None else "none"
 
     # --- what sessions ask -------------------------------------------------------------------
-    def hello(self) -> TargetHello:
+    def hello(self) -> wire.TargetHello:
         loop = self.loop
-        return TargetHello(
-            protocol=PROTOCOL_VERSION, target=EMULATOR_NAME, version=afm.__version__,
-            sample_rate_hz=self.config.sample_rate_hz, capabilities=list(CAPABILITIES),
-            telemetry_columns=list(TELEMETRY_COLUMNS), heartbeat_s=HEARTBEAT_S, watchdog_s=self.watchdog_s,
-            max_frame_bytes=MAX_FRAME_BYTES, design_id=loop.design_id if loop is not None else None,
+        return wire.TargetHello(
+            protocol=wire.PROTOCOL_VERSION, target=EMULATOR_NAME, version=afm.__version__,
+            sample_rate_hz=self.config.sample_rate_hz, capabilities=list(wire.CAPABILITIES),
+            telemetry_columns=list(TELEMETRY_COLUMNS), heartbeat_s=wire.HEARTBEAT_S, watchdog_s=self.watchdog_s,
+            max_frame_bytes=wire.MAX_FRAME_BYTES, design_id=loop.design_id if loop is not None else None,
             last_fault=loop.last_fault[:2000] if loop is not None and loop.last_fault else None,
         )  # fmt: skip
 
-    def ping_result(self, msg: Ping) -> dict:
+    def ping_result(self, msg: wire.Ping) -> dict:
         loop = self.loop
         return {"t": msg.t, "wall_time": time.time(), "loop_time_s": loop.sim.time_s if loop is not None else 0.0}
 
-    def state_message(self) -> State | None:
+    def state_message(self) -> wire.State | None:
         loop = self.loop
         if loop is None:
             return None
         st = loop.state().model_copy(update={"target_kind": "tcp"})
         s = loop.stats()
-        stats = LoopStatsMsg(
-            loop_rate_hz=s.loop_rate_hz, deadline_misses=s.deadline_misses,
-            worst_lateness_s=float(s.worst_lateness_s), samples=int(s.samples),
-        )  # fmt: skip
-        return State(state=st, stats=stats)
+        return wire.State(state=st, stats=wire.LoopStatsMsg(**dataclasses.asdict(s)))
 
     def execute(self, msg: object, session: _Session) -> dict:
         """Carry out one command on the loop (the commands thread of ``session``); the ack's result."""
-        if isinstance(msg, Upload):
+        if isinstance(msg, wire.Upload):
             return self._upload(msg)
         loop = self.loop
-        if isinstance(msg, Retract):
+        if isinstance(msg, wire.Retract):
             if loop is None:
                 return {"retracted": True, "note": "no design uploaded: the tip is held retracted"}
             loop.retract(msg.origin)
@@ -653,20 +586,20 @@ class Emulator:
             raise CommandRefused(
                 "no design uploaded: the target holds the tip retracted until the backend uploads its controllers"
             )
-        if isinstance(msg, Land):
+        if isinstance(msg, wire.Land):
             loop.land(msg.protocol)
             return {"protocol": msg.protocol}
-        if isinstance(msg, Selector):
+        if isinstance(msg, wire.Selector):
             info = loop.set_selector(msg.position)
             return {"switch": info.model_dump(mode="json") if info is not None else None}
-        if isinstance(msg, ForceSetpoint):
+        if isinstance(msg, wire.ForceSetpoint):
             return {"delta_f_hz": loop.set_force_setpoint(msg.delta_f_hz)}
-        if isinstance(msg, StartSweep):
+        if isinstance(msg, wire.StartSweep):
             center = loop.start_sweep(msg.request, msg.sweep_id, _SweepForwarder(session, msg.sweep_id))
             return {"center_m": center}
         raise CommandRefused(f"command {getattr(msg, 'type', '?')!r} is not supported by this target")
 
-    def _upload(self, msg: Upload) -> dict:
+    def _upload(self, msg: wire.Upload) -> dict:
         inst = prepare_upload(msg, self.config.sample_rate_hz)
         if self._warm is not None:
             self._warm.join()
@@ -707,7 +640,7 @@ class Emulator:
     def _on_event(self, ev: dict) -> None:
         """From the loop thread: to the connected backend, or into the backlog for the next one."""
         try:
-            body = EventBody(
+            body = wire.EventBody(
                 kind=str(ev["kind"])[:64], time_s=float(ev.get("time_s", 0.0)),
                 wall_time=float(ev.get("wall_time", time.time())), message=str(ev.get("message", ""))[:2000],
                 detail=ev.get("detail") or {},
@@ -718,9 +651,9 @@ class Emulator:
         with self._lock:
             s = self.session
             if s is not None and s.established and s.alive:
-                s.outbox.put(Event(event=body))
+                s.outbox.put(wire.Event(event=body))
             else:
-                self._backlog.append(Event(event=body, backlog=True))
+                self._backlog.append(wire.Event(event=body, backlog=True))
 
     def on_established(self, session: _Session) -> None:
         """After the hello: the backlog first, then live events (under the lock the loop's events take)."""
@@ -779,27 +712,11 @@ def _readable(sock: socket.socket) -> bool:
 def _peer_gone(sock: socket.socket) -> bool:
     """Whether the peer of ``sock`` has closed its end (readable, and nothing but end-of-stream to read)."""
     try:
-        readable, _, _ = select.select([sock], [], [], 0)
-        return bool(readable) and sock.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) == b""
+        return _readable(sock) and sock.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) == b""
     except BlockingIOError:
         return False
     except (OSError, ValueError):  # reset, or already closed
         return True
-
-
-def _plain(obj: object) -> object:
-    """A result or summary as msgpack-safe plain data (numpy scalars and arrays converted)."""
-    if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return None
-    return obj
 
 
 def run_emulator(

@@ -23,10 +23,8 @@ from __future__ import annotations
 
 import contextlib
 import itertools
-import json
 import logging
 import queue
-import re
 import socket
 import threading
 import time
@@ -37,50 +35,13 @@ from concurrent.futures import Future
 from pydantic import BaseModel, ValidationError
 
 import afm
-from afm.design import compensators_from_doc, controller_from_doc
-from afm.protocols.plan import load_protocol, preset_protocols
+from afm.design import compensators_from_doc, controller_from_doc, dumps_design
+from afm.protocols.plan import preset_protocol_documents
 from afm.protocols.supervisor import RETRACT_PHASES
 from afm.simulation.discrete import discretise_controller
 from afm.simulation.probe import ProbeParams, load_probe
-from afm.targets.base import CommandRefused, LoopStats, SweepSink, TargetOffline, TelemetryRing, safe_setpoint_range
-from afm.targets.wire import (
-    HANDSHAKE_TIMEOUT_S,
-    HEARTBEAT_S,
-    LINK_TIMEOUT_S,
-    MAX_FRAME_BYTES,
-    PROTOCOL_VERSION,
-    SEND_TIMEOUT_S,
-    TO_BACKEND,
-    Ack,
-    BackendHello,
-    Bye,
-    Connection,
-    ControllerUpload,
-    Error,
-    Event,
-    ForcePidUpload,
-    ForceSetpoint,
-    FrameDecoder,
-    Land,
-    Ping,
-    Refused,
-    Retract,
-    SafetyUpload,
-    Selector,
-    StartSweep,
-    State,
-    SupervisorUpload,
-    SweepBlock,
-    SweepDone,
-    TargetHello,
-    Telemetry,
-    Upload,
-    WireError,
-    decode,
-    encode,
-    parse,
-    read_hello,
-)
+from afm.targets import wire
+from afm.targets.base import CommandRefused, EventSource, LoopStats, SweepSink, TargetOffline, TelemetryRing
 from afm_shared.schemas import DesignDocument, LoopState, SafetyLimits, SweepRequest, SwitchInfo
 
 log = logging.getLogger("afm.remote")
@@ -98,31 +59,7 @@ SEND_QUEUE_LIMIT = 1024
 #: samples of round-trip time and telemetry latency kept for the link statistics
 STATS_WINDOW = 200
 
-_ADDRESS = re.compile(r"^(?:\[(?P<ip6>[0-9A-Fa-f:.]+)\]|(?P<host>[A-Za-z0-9.-]+)):(?P<port>[0-9]{1,5})$")
 _STOP = object()
-
-
-def parse_address(address: str) -> tuple[str, int]:
-    """``HOST:PORT`` (IPv6 as ``[::1]:PORT``) -> ``(host, port)``.
-
-    >>> parse_address("127.0.0.1:5020"), parse_address("[::1]:7")
-    (('127.0.0.1', 5020), ('::1', 7))
-
-    Raises
-    ------
-    ValueError
-        Anything else.
-    """
-    m = _ADDRESS.match(address)
-    port = int(m["port"]) if m else 0
-    if not m or not 1 <= port <= 65535:
-        raise ValueError(f"target address must be HOST:PORT with PORT in 1..65535, got {address!r}")
-    return m["ip6"] or m["host"], port
-
-
-def bundled_protocols() -> dict[str, dict]:
-    """The supervisor's protocols as data: every bundled ``afm-protocol/1`` document, by name."""
-    return {name: load_protocol(name).model_dump(mode="json") for name in preset_protocols()}
 
 
 def build_upload(
@@ -135,7 +72,7 @@ def build_upload(
     probe: ProbeParams | None = None,
     protocols: dict[str, dict] | None = None,
     design_json: str | None = None,
-) -> Upload:
+) -> wire.Upload:
     """The ``upload`` of a design for a target running at ``sample_rate_hz``.
 
     The controllers are discretised exactly as the simulator does
@@ -150,51 +87,36 @@ def build_upload(
     dt = 1.0 / sample_rate_hz
     comps = compensators_from_doc(design)
     controllers = {
-        c: ControllerUpload.of(discretise_controller(controller_from_doc(getattr(design, c)), comps[c], dt))
+        c: wire.ControllerUpload.of(discretise_controller(controller_from_doc(getattr(design, c)), comps[c], dt))
         for c in ("c1", "c2")
     }
     probe = probe or load_probe()
     limits = design.actuator.limits
     pid = design.force_pid
-    return Upload(
+    return wire.Upload(
         id=request_id, mode=mode, design_id=design_id,
-        design_json=design_json or dumps_compact(design), sample_rate_hz=float(sample_rate_hz),
+        design_json=design_json or dumps_design(design, compact=True), sample_rate_hz=float(sample_rate_hz),
         controllers=controllers,
-        force_pid=ForcePidUpload(kp_m_per_hz=pid.kp_m_per_hz, ki_m_per_hz_s=pid.ki_m_per_hz_s,
+        force_pid=wire.ForcePidUpload(kp_m_per_hz=pid.kp_m_per_hz, ki_m_per_hz_s=pid.ki_m_per_hz_s,
                                  kd_m_s_per_hz=pid.kd_m_s_per_hz, slope_hz_per_m=pid.slope_hz_per_m),
-        safety=SafetyUpload(crash_delta_f_hz=probe.crash_limit_hz, abort_abs_delta_f_hz=probe.abort_abs_hz,
+        safety=wire.SafetyUpload(crash_delta_f_hz=probe.crash_limit_hz, abort_abs_delta_f_hz=probe.abort_abs_hz,
                             fine_travel_m=limits.fine_travel_m, u_min_v=limits.u_min_v, u_max_v=limits.u_max_v),
-        supervisor=SupervisorUpload(protocols=protocols if protocols is not None else bundled_protocols()),
+        supervisor=wire.SupervisorUpload(protocols=protocols if protocols is not None else preset_protocol_documents()),
     )  # fmt: skip
 
 
-def dumps_compact(design: DesignDocument) -> str:
-    """The design document as compact JSON (the upload carries it for reference)."""
-    return json.dumps(design.model_dump(mode="json"), allow_nan=False, separators=(",", ":"))
+def _summary(recent: deque[float] | None) -> dict[str, float | None]:
+    """Last, mean and max of the recent values of a measurement (round trip, latency)."""
+    v = list(recent or ())
+    return {"last": v[-1], "mean": sum(v) / len(v), "max": max(v)} if v else dict.fromkeys(("last", "mean", "max"))
 
 
-class _Window:
-    """Recent values of a measurement (round trip, latency): last, mean, max."""
-
-    def __init__(self, n: int = STATS_WINDOW):
-        self._v: deque[float] = deque(maxlen=n)
-
-    def add(self, v: float) -> None:
-        self._v.append(v)
-
-    def summary(self) -> dict[str, float | None]:
-        v = list(self._v)
-        if not v:
-            return {"last": None, "mean": None, "max": None}
-        return {"last": v[-1], "mean": sum(v) / len(v), "max": max(v)}
-
-
-class _Link(Connection):
+class _Link(wire.Connection):
     """One established connection to the target: the send queue, the writer thread, the waiting commands."""
 
     peer_closed = "the target closed the connection"
 
-    def __init__(self, sock: socket.socket, hello: TargetHello, decoder: FrameDecoder, early: list[bytes]):
+    def __init__(self, sock: socket.socket, hello: wire.TargetHello, decoder: wire.FrameDecoder, early: list[bytes]):
         super().__init__(sock, "the target", decoder)
         self.hello, self.early = hello, early
         self.reason: str | None = None
@@ -205,7 +127,7 @@ class _Link(Connection):
         self.went_online = False
         self.expected_sample: int | None = None
         self.sweeps: dict[str, SweepSink] = {}
-        self.rtt = _Window()
+        self.rtt: deque[float] = deque(maxlen=STATS_WINDOW)
         self._queue: queue.Queue = queue.Queue(SEND_QUEUE_LIMIT)
         self._pending: dict[int, Future] = {}
         self._pings: dict[int, float] = {}
@@ -233,19 +155,19 @@ class _Link(Connection):
         with self._lock:
             self._pending.pop(rid, None)
 
-    def resolve(self, msg: Ack | Refused | Error) -> None:
+    def resolve(self, msg: wire.Ack | wire.Refused | wire.Error) -> None:
         """An answer to the command (or ping) with ``msg.id``; unknown ids (late answers) are ignored."""
         with self._lock:
             sent = self._pings.pop(msg.id, None)
             fut = self._pending.pop(msg.id, None)
         if sent is not None:
-            self.rtt.add(time.monotonic() - sent)
+            self.rtt.append(time.monotonic() - sent)
             return
         if fut is None:
             return
-        if isinstance(msg, Ack):
+        if isinstance(msg, wire.Ack):
             fut.set_result(msg.result)
-        elif isinstance(msg, Refused):
+        elif isinstance(msg, wire.Refused):
             fut.set_exception(CommandRefused(msg.message))
         else:
             fut.set_exception(CommandRefused(f"the target could not read the command ({msg.code}): {msg.message}"))
@@ -265,7 +187,7 @@ class _Link(Connection):
                 item = None
             if item is _STOP:
                 return
-            if item is not None and (not self.send(item) or isinstance(item, Bye)):
+            if item is not None and (not self.send(item) or isinstance(item, wire.Bye)):
                 return
             now = time.monotonic()
             if now >= next_ping:  # checked after every item too: a burst of commands never starves the heartbeat
@@ -275,14 +197,14 @@ class _Link(Connection):
                     self._pings[rid] = now
                     if len(self._pings) > STATS_WINDOW:  # unanswered pings: keep the table small
                         self._pings.pop(next(iter(self._pings)))
-                if not self.send(Ping(id=rid, t=time.time())):
+                if not self.send(wire.Ping(id=rid, t=time.time())):
                     return
 
     # --- end ---------------------------------------------------------------------------------
     def say_bye(self, timeout: float = 1.0) -> None:
         """Leave on purpose: the target retracts the tip in order (no fault) and closes."""
         with contextlib.suppress(queue.Full):
-            self._queue.put_nowait(Bye())
+            self._queue.put_nowait(wire.Bye())
         if self._writer is not None:
             self._writer.join(timeout)
 
@@ -304,17 +226,17 @@ class _Link(Connection):
     def release(self) -> None:
         """After :meth:`close`: wait for the writer, then free the socket."""
         if self._writer is not None:
-            self._writer.join(SEND_TIMEOUT_S)
+            self._writer.join(wire.SEND_TIMEOUT_S)
         self.free_socket()
 
 
-class RemoteTarget:
-    """A loop target reached over ``afm-target/1`` at ``address`` (``HOST:PORT``).
+class RemoteTarget(EventSource):
+    """A loop target reached over ``afm-target/1`` at ``host:port``.
 
     Parameters
     ----------
-    address : str
-        ``HOST:PORT`` of the target (``[v6]:PORT`` for IPv6).
+    host, port : str, int
+        Where the target listens (``afm.service.settings.parse_target`` reads them from ``tcp://HOST:PORT``).
     design : DesignDocument
         The design uploaded at every connection (a ``load_design`` replaces it).
     design_id : str
@@ -330,36 +252,37 @@ class RemoteTarget:
 
     def __init__(
         self,
-        address: str,
+        host: str,
+        port: int,
         design: DesignDocument,
         design_id: str,
         *,
-        heartbeat_s: float = HEARTBEAT_S,
-        link_timeout_s: float = LINK_TIMEOUT_S,
+        heartbeat_s: float = wire.HEARTBEAT_S,
+        link_timeout_s: float = wire.LINK_TIMEOUT_S,
         ring_capacity: int = 1 << 19,
         probe: ProbeParams | None = None,
     ):
-        self._host, self._port = parse_address(address)
-        self.address = address
+        self._host, self._port = host, port
+        self.address = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
         self.design, self.design_id = design, design_id
         self.heartbeat_s, self.link_timeout_s = heartbeat_s, link_timeout_s
         self.telemetry = TelemetryRing(ring_capacity)
         self._probe = probe or load_probe()
-        self._protocols = bundled_protocols()
-        self._subscribers: list[Callable[[dict], None]] = []
+        self._protocols = preset_protocol_documents()
+        super().__init__()
         self._lock = threading.Lock()
         self._online = False
         self._link: _Link | None = None
         self._snapshot = self._offline_state()
         self._stats = LoopStats(DEFAULT_RATE_HZ, 0, 0.0, 0)
         self._description: dict = {}
-        self._templates: dict[tuple[str, float], Upload] = {}
+        self._templates: dict[tuple[str, float], wire.Upload] = {}
         self._json: dict[str, str] = {}
         self._offline_announced = False
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         # link statistics (read by link_stats(); written by the link thread only)
-        self._latency = _Window()
+        self._latency: deque[float] = deque(maxlen=STATS_WINDOW)
         self._counts = {"connections": 0, "blocks": 0, "samples": 0, "gap_samples": 0, "dropped_by_target": 0,
                         "bad_messages": 0}  # fmt: skip
         self.last_error: str | None = None
@@ -402,14 +325,7 @@ class RemoteTarget:
 
     def health(self) -> dict:
         """The target fields of ``GET /api/health``."""
-        st = self.stats()
-        return {
-            "target_online": self.online,
-            "loop_mode": self.state().mode,
-            "loop_rate_hz": st.loop_rate_hz,
-            "deadline_misses": st.deadline_misses,
-            "worst_lateness_s": st.worst_lateness_s,
-        }
+        return self.stats().health(self.online, self.state().mode)
 
     def model_description(self) -> dict:
         """What runs the loop (stored with every sweep): this address and the target's own description."""
@@ -420,31 +336,25 @@ class RemoteTarget:
         link = self._link
         return {
             "online": self.online,
-            "rtt_s": link.rtt.summary() if link is not None else _Window().summary(),
-            "telemetry_latency_s": self._latency.summary(),
+            "rtt_s": _summary(link.rtt if link is not None else None),
+            "telemetry_latency_s": _summary(self._latency),
             **self._counts,
             "last_error": self.last_error,
         }
 
     # --- events ------------------------------------------------------------------------------
-    def subscribe(self, callback: Callable[[dict], None]) -> Callable[[], None]:
-        """Call ``callback(event)`` from the link thread for every event; returns the unsubscribe function."""
-        self._subscribers.append(callback)
-
-        def unsubscribe() -> None:
-            with contextlib.suppress(ValueError):
-                self._subscribers.remove(callback)
-
-        return unsubscribe
-
     def _emit(self, kind: str, message: str, detail: dict | None = None, time_s: float | None = None) -> None:
         t = self._snapshot.time_s if time_s is None else time_s
         ev = {"kind": kind, "time_s": t, "message": message, "detail": detail or {}, "wall_time": time.time()}
-        for cb in list(self._subscribers):
-            with contextlib.suppress(Exception):  # a subscriber's failure must never stop the link
-                cb(ev)
+        self._publish(ev)
 
     # --- commands ----------------------------------------------------------------------------
+    def _online_link(self) -> _Link:
+        link = self._link
+        if link is None or not self._online:
+            raise TargetOffline(f"the target at {self.address} is offline")
+        return link
+
     def _command(self, build: Callable[[int], BaseModel], what: str, timeout: float) -> dict:
         """Send a command and wait for its answer.
 
@@ -455,9 +365,7 @@ class RemoteTarget:
         TargetOffline
             Offline, or no answer within ``timeout``.
         """
-        link = self._link
-        if link is None or not self._online:
-            raise TargetOffline(f"the target at {self.address} is offline")
+        link = self._online_link()
         rid, fut = link.request(build)
         try:
             return fut.result(timeout)
@@ -467,7 +375,7 @@ class RemoteTarget:
 
     def land(self, protocol: str = "protocol-iii") -> None:
         """Run an uploaded protocol's landing; raises CommandRefused (tip not retracted) or TargetOffline."""
-        self._command(lambda i: Land(id=i, protocol=protocol), "land", REPLY_TIMEOUT_S)
+        self._command(lambda i: wire.Land(id=i, protocol=protocol), "land", REPLY_TIMEOUT_S)
 
     def retract(self, origin: str) -> None:
         """The safety stop: never raises for a link problem (the target's watchdog retracts by itself).
@@ -476,7 +384,7 @@ class RemoteTarget:
         purpose: the heartbeats stop, so the watchdog retracts.
         """
         try:
-            self._command(lambda i: Retract(id=i, origin=origin[:2000]), "retract", RETRACT_TIMEOUT_S)
+            self._command(lambda i: wire.Retract(id=i, origin=origin[:2000]), "retract", RETRACT_TIMEOUT_S)
         except CommandRefused as exc:  # a target must always take it; report, never hide
             log.error("the target refused a retract: %s", exc)
             self._emit("fault", f"the target refused a retract: {exc}")
@@ -488,24 +396,22 @@ class RemoteTarget:
 
     def set_selector(self, position: str) -> SwitchInfo | None:
         """Fig. 20a's selector on the target; the measured voltage step, None when it was there already."""
-        r = self._command(lambda i: Selector(id=i, position=position), "selector", REPLY_TIMEOUT_S)
+        r = self._command(lambda i: wire.Selector(id=i, position=position), "selector", REPLY_TIMEOUT_S)
         try:
             return SwitchInfo.model_validate(r["switch"]) if r.get("switch") is not None else None
         except (KeyError, ValidationError) as exc:
-            raise WireError(f"the target's answer to 'selector' is malformed: {exc}") from None
+            raise wire.WireError(f"the target's answer to 'selector' is malformed: {exc}") from None
 
     def set_force_setpoint(self, delta_f_hz: float) -> float:
         """The force-control setpoint (Hz), as the target accepted it."""
         r = self._command(
-            lambda i: ForceSetpoint(id=i, delta_f_hz=float(delta_f_hz)), "force_setpoint", REPLY_TIMEOUT_S
+            lambda i: wire.ForceSetpoint(id=i, delta_f_hz=float(delta_f_hz)), "force_setpoint", REPLY_TIMEOUT_S
         )
         return _number(r, "delta_f_hz", "force_setpoint")
 
     def load_design(self, design: DesignDocument, design_id: str) -> None:
         """Upload a new design (``install``): refused by the target unless the tip is retracted."""
-        link = self._link
-        if link is None or not self._online:
-            raise TargetOffline(f"the target at {self.address} is offline")
+        link = self._online_link()
         template = self._template(design, design_id, link.hello.sample_rate_hz)
         build = lambda i: template.model_copy(update={"id": i, "mode": "install"})  # noqa: E731
         r = self._command(build, "upload", UPLOAD_TIMEOUT_S)
@@ -515,13 +421,11 @@ class RemoteTarget:
 
     def start_sweep(self, req: SweepRequest, sweep_id: str, sink: SweepSink) -> float:
         """Start a sweep on the target; its blocks go to ``sink`` as they arrive. Returns the sine's centre (m)."""
-        link = self._link
-        if link is None or not self._online:
-            raise TargetOffline(f"the target at {self.address} is offline")
+        link = self._online_link()
         link.sweeps[sweep_id] = sink  # before the command: blocks may follow the ack at once
         try:
             r = self._command(
-                lambda i: StartSweep(id=i, sweep_id=sweep_id, request=req), "start_sweep", REPLY_TIMEOUT_S
+                lambda i: wire.StartSweep(id=i, sweep_id=sweep_id, request=req), "start_sweep", REPLY_TIMEOUT_S
             )
         except BaseException:
             link.sweeps.pop(sweep_id, None)
@@ -532,11 +436,11 @@ class RemoteTarget:
     def _run(self) -> None:
         delay = BACKOFF_S[0]
         # the design's JSON (~0.2 s) now, not between a handshake and the first heartbeat
-        self._json = {self.design_id: dumps_compact(self.design)}
+        self._json = {self.design_id: dumps_design(self.design, compact=True)}
         while not self._stop.is_set():
             try:
                 link = self._open()
-            except (OSError, WireError) as exc:
+            except (OSError, wire.WireError) as exc:
                 self._unreachable(exc)
                 self._stop.wait(delay)
                 delay = min(2 * delay, BACKOFF_S[1])
@@ -571,11 +475,13 @@ class RemoteTarget:
         sock = socket.create_connection((self._host, self._port), timeout=CONNECT_TIMEOUT_S)
         try:
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            sock.settimeout(HANDSHAKE_TIMEOUT_S)
-            sock.sendall(encode(BackendHello(protocol=PROTOCOL_VERSION, client=f"afm-backend {afm.__version__}")))
-            decoder = FrameDecoder(MAX_FRAME_BYTES)
-            obj, pipelined = read_hello(sock, decoder, "the target")
-            hello = parse(obj, {"hello": TargetHello})
+            sock.settimeout(wire.HANDSHAKE_TIMEOUT_S)
+            sock.sendall(
+                wire.encode(wire.BackendHello(protocol=wire.PROTOCOL_VERSION, client=f"afm-backend {afm.__version__}"))
+            )
+            decoder = wire.FrameDecoder(wire.MAX_FRAME_BYTES)
+            obj, pipelined = wire.read_hello(sock, decoder, "the target")
+            hello = wire.parse(obj, {"hello": wire.TargetHello})
             sock.settimeout(None)
         except BaseException:
             sock.close()
@@ -610,30 +516,30 @@ class RemoteTarget:
 
     def _dispatch(self, link: _Link, payload: bytes) -> None:
         try:
-            msg = parse(decode(payload), TO_BACKEND)
-        except WireError as exc:
+            msg = wire.parse(wire.decode(payload), wire.TO_BACKEND)
+        except wire.WireError as exc:
             link.bad_messages += 1
             self._counts["bad_messages"] += 1
             log.warning("invalid message from the target: %s", exc)
             return
-        if isinstance(msg, Telemetry):
+        if isinstance(msg, wire.Telemetry):
             self._on_telemetry(link, msg)
-        elif isinstance(msg, State):
+        elif isinstance(msg, wire.State):
             self._on_state(link, msg)
-        elif isinstance(msg, Ack | Refused):
+        elif isinstance(msg, wire.Ack | wire.Refused):
             link.resolve(msg)
-        elif isinstance(msg, Error):
+        elif isinstance(msg, wire.Error):
             log.warning("the target reports an error (%s): %s", msg.code, msg.message)
             if msg.id is not None:
                 link.resolve(msg)
-        elif isinstance(msg, Event):
+        elif isinstance(msg, wire.Event):
             self._on_event(msg)
-        elif isinstance(msg, SweepBlock | SweepDone):
+        elif isinstance(msg, wire.SweepBlock | wire.SweepDone):
             self._on_sweep(link, msg)
         else:  # a second hello: harmless
             log.warning("unexpected %r from the target", msg.type)
 
-    def _on_telemetry(self, link: _Link, msg: Telemetry) -> None:
+    def _on_telemetry(self, link: _Link, msg: wire.Telemetry) -> None:
         rows = msg.rows()
         if link.expected_sample is not None and msg.first_sample != link.expected_sample:
             gap = msg.first_sample - link.expected_sample
@@ -645,10 +551,10 @@ class RemoteTarget:
         self._counts["blocks"] += 1
         self._counts["samples"] += rows.shape[0]
         self._counts["dropped_by_target"] += msg.dropped
-        self._latency.add(time.time() - msg.send_time)
+        self._latency.append(time.time() - msg.send_time)
         self.telemetry.append(rows)
 
-    def _on_state(self, link: _Link, msg: State) -> None:
+    def _on_state(self, link: _Link, msg: wire.State) -> None:
         st = msg.state.model_copy(update={"target_kind": "tcp", "target_online": True})
         s = msg.stats
         with self._lock:
@@ -657,20 +563,20 @@ class RemoteTarget:
         link.got_state = True
         self._maybe_online(link)
 
-    def _on_event(self, msg: Event) -> None:
+    def _on_event(self, msg: wire.Event) -> None:
         e = msg.event
         detail = dict(e.detail)
         if msg.backlog:  # it happened while no backend was connected (e.g. the watchdog's retract)
             detail.update(replayed=True, target_wall_time=e.wall_time)
         self._emit(e.kind, e.message, detail, e.time_s)
 
-    def _on_sweep(self, link: _Link, msg: SweepBlock | SweepDone) -> None:
+    def _on_sweep(self, link: _Link, msg: wire.SweepBlock | wire.SweepDone) -> None:
         sink = link.sweeps.get(msg.sweep_id)
         if sink is None:
             log.warning("%s of an unknown sweep %s", msg.type, msg.sweep_id)
             return
         try:
-            if isinstance(msg, SweepBlock):
+            if isinstance(msg, wire.SweepBlock):
                 sink.block(msg.arrays())
             else:
                 link.sweeps.pop(msg.sweep_id, None)
@@ -743,11 +649,11 @@ class RemoteTarget:
             self._emit("target_offline", f"target {self.address} offline: {reason}; retrying", {"reason": reason})
 
     # --- helpers -------------------------------------------------------------------------------
-    def _template(self, design: DesignDocument, design_id: str, rate: float) -> Upload:
+    def _template(self, design: DesignDocument, design_id: str, rate: float) -> wire.Upload:
         """The upload of ``design`` at ``rate``, cached per design and rate."""
         key = (design_id, rate)
         if key not in self._templates:
-            text = self._json.get(design_id) or dumps_compact(design)
+            text = self._json.get(design_id) or dumps_design(design, compact=True)
             self._json = {design_id: text}
             self._templates = {k: v for k, v in self._templates.items() if k[0] == design_id}
             self._templates[key] = build_upload(
@@ -767,7 +673,7 @@ class RemoteTarget:
     def _offline_state(self) -> LoopState:
         """What ``state()`` says before the target ever answered."""
         p, lim, d = self._probe, self.design.actuator.limits, self.design
-        lo, hi = safe_setpoint_range(p.contact_threshold_hz, p.detection_hz)
+        lo, hi = p.setpoint_range_hz
         return LoopState(
             target_kind="tcp", target_online=False, mode="offline", online_controller="none", selector="controller2",
             design_id=self.design_id, design_name=d.name, time_s=0.0, z_m=0.0, z_ref_m=0.0, delta_f_hz=0.0, u_v=0.0,
@@ -782,5 +688,5 @@ class RemoteTarget:
 def _number(r: dict, key: str, what: str) -> float:
     v = r.get(key)
     if not isinstance(v, int | float) or isinstance(v, bool):
-        raise WireError(f"the target's answer to {what!r} lacks a number {key!r}: {r}")
+        raise wire.WireError(f"the target's answer to {what!r} lacks a number {key!r}: {r}")
     return float(v)

@@ -21,7 +21,6 @@ loop goes on retracting.
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import queue
 import sys
@@ -35,12 +34,12 @@ import numpy as np
 from afm.errors import AFMError
 from afm.protocols.plan import Protocol, load_protocol
 from afm.protocols.supervisor import RETRACT_PHASES, Supervisor, sim_margins
-from afm.protocols.sweep import cycles, sweep_center, sweep_protocol
+from afm.protocols.sweep import SweepSink, SweepStream, sweep_center, sweep_protocol
+from afm.realtime import normal_scheduling, request_real_time
 from afm.simulation import kernel as kn
 from afm.simulation.config import SimConfig, load_sim_config
 from afm.simulation.engine import SimulationDiverged, Simulator
-from afm.targets.base import CommandRefused, LoopStats, SweepSink, TelemetryRing, safe_setpoint_range
-from afm.targets.scheduling import normal_scheduling, request_real_time
+from afm.targets.base import CommandRefused, EventSource, LoopStats, TelemetryRing
 from afm_shared.schemas import CONTROLLER_CODES, DesignDocument, LoopState, SafetyLimits, SweepRequest, SwitchInfo
 
 log = logging.getLogger("afm.targets.sim")
@@ -59,7 +58,7 @@ def telemetry_rows(rows: np.ndarray) -> np.ndarray:
 Adapt = Callable[[Simulator], dict[str, float]]
 
 
-class SimTarget:
+class SimTarget(EventSource):
     """Simulated AFM behind the :class:`afm.targets.base.Target` protocol: the loop runner, paced to real time.
 
     Parameters
@@ -82,7 +81,7 @@ class SimTarget:
         Deadlines (``tick_s``, ``max_lag_s``) stay in wall-clock time.
     real_time : bool, optional
         Ask for real-time scheduling of the loop's thread
-        (:func:`afm.targets.scheduling.request_real_time`); what it got is
+        (:func:`afm.realtime.request_real_time`); what it got is
         :attr:`scheduling`, reported by :meth:`health`.
     """
 
@@ -115,7 +114,7 @@ class SimTarget:
         self.tick_s, self.max_lag_s = tick_s, max_lag_s
         self.telemetry = TelemetryRing(ring_capacity)
         self._commands: queue.Queue = queue.Queue()
-        self._subscribers: list[Callable[[dict], None]] = []
+        super().__init__()
         self._thread: threading.Thread | None = None
         self._running = threading.Event()
         self._lock = threading.Lock()
@@ -141,9 +140,7 @@ class SimTarget:
         self.contact = False
         self.detection_z: float | None = None
         self.threshold_z: float | None = None
-        self._sweep: tuple[str, SweepSink, SweepRequest] | None = None
-        self._sweep_t0: float | None = None
-        self._sweep_rows = 0
+        self._sweep: SweepStream | None = None
         self._update_snapshot()
 
     # --- the loop thread -----------------------------------------------------------------
@@ -223,11 +220,13 @@ class SimTarget:
             self.sup.fault(message)
             self.selector, self.mode, self.last_fault = "controller2", "retracting", message
 
+    def _supervisor(self, protocol: Protocol, **live) -> Supervisor:
+        """A supervisor of ``protocol`` on this loop: its events to the subscribers, its rows to the telemetry."""
+        return Supervisor(self.sim, protocol, on_event=self._emit, keep_records=False, on_rows=self._push, **live)
+
     def _safety_supervisor(self) -> Supervisor:
         """A supervisor for the built-in retract sequence only (no protocol of its own runs)."""
-        return Supervisor(
-            self.sim, load_protocol("protocol-ii"), on_event=self._emit, keep_records=False, on_rows=self._push
-        )
+        return self._supervisor(load_protocol("protocol-ii"))
 
     def _push(self, rows: np.ndarray) -> None:
         if not rows.size:
@@ -235,18 +234,9 @@ class SimTarget:
         self.telemetry.append(telemetry_rows(rows))
         cur = self.sup.current if self.sup is not None else None
         if self._sweep is not None and cur is not None and cur.record:  # the sweep plan records its sine, only it
-            self._sweep_block(rows)
+            self._sweep.block(rows)
 
     # --- events ---------------------------------------------------------------------------
-    def subscribe(self, callback: Callable[[dict], None]) -> Callable[[], None]:
-        self._subscribers.append(callback)
-
-        def unsubscribe() -> None:
-            with contextlib.suppress(ValueError):
-                self._subscribers.remove(callback)
-
-        return unsubscribe
-
     def _emit(self, ev: dict) -> None:
         ev = {**ev, "wall_time": time.time()}
         kind = ev["kind"]
@@ -255,9 +245,7 @@ class SimTarget:
             self.detection_z = ev["detail"].get("z_m")
         elif kind == "contact_threshold":
             self.threshold_z = ev["detail"].get("z_m")
-        for cb in list(self._subscribers):
-            with contextlib.suppress(Exception):  # a subscriber's failure must never stop the loop
-                cb(ev)
+        self._publish(ev)
 
     def _event(self, kind: str, message: str, **detail) -> None:
         self._emit({"kind": kind, "time_s": self.sim.time_s, "message": message, "detail": detail})
@@ -287,16 +275,9 @@ class SimTarget:
             except Exception as exc:  # a refused command goes back to its caller; the loop goes on
                 fut.set_exception(exc)
 
-    def _supervise(self, protocol) -> None:
-        sup = Supervisor(
-            self.sim,
-            protocol,
-            stop_before_force=True,
-            on_event=self._emit,
-            keep_records=False,
-            on_rows=self._push,
-            background=self._background,  # the PID tuning (tens of ms of python-control) off the loop thread
-        )
+    def _supervise(self, protocol: Protocol) -> None:
+        # the PID tuning (tens of ms of python-control) in the background, off the loop thread
+        sup = self._supervisor(protocol, stop_before_force=True, background=self._background)
         sup.start()
         self.sup = sup  # only once it started: a refused start leaves the running supervisor in charge
 
@@ -396,13 +377,8 @@ class SimTarget:
 
         return self._call(go)
 
-    def setpoint_range(self) -> tuple[float, float]:
-        """Safe Delta-f setpoints: the characterised region, between the contact threshold and the detection level."""
-        p = self.sim.probe
-        return safe_setpoint_range(p.contact_threshold_hz, p.detection_hz)
-
     def set_force_setpoint(self, delta_f_hz: float) -> float:
-        lo, hi = self.setpoint_range()
+        lo, hi = self.sim.probe.setpoint_range_hz
 
         def go():
             if not lo <= delta_f_hz <= hi:
@@ -461,7 +437,7 @@ class SimTarget:
                 )
             except AFMError as exc:
                 raise CommandRefused(str(exc)) from None
-            self._sweep, self._sweep_t0, self._sweep_rows = (sweep_id, sink, req), None, 0
+            self._sweep = SweepStream(sweep_id, sink, req, self.config.sample_rate_hz)
             self._supervise(sweep_protocol(req, center, self.sim.z_ref_m))
             self.mode = "sweeping"
             self._event("sweep_started", f"sweep {sweep_id} started", sweep_id=sweep_id, center_m=center)
@@ -470,33 +446,14 @@ class SimTarget:
         return self._call(go)
 
     # --- sweeps ------------------------------------------------------------------------------
-    def _sweep_block(self, rows: np.ndarray) -> None:
-        _, sink, req = self._sweep
-        # keep the samples on the record's grid (global sample index multiple of the step)
-        step = max(1, round(self.config.sample_rate_hz / req.record_rate_hz))
-        rows = rows[np.round(rows[:, kn.C_T] * self.config.sample_rate_hz).astype(np.int64) % step == 0]
-        if not rows.size:
-            return
-        t = rows[:, kn.C_T]
-        if self._sweep_t0 is None:
-            self._sweep_t0 = float(t[0])
-        # the sweep's sine starts at its bottom (phase -pi/2): it rises while cos(omega t - pi/2) >= 0
-        rising = np.cos(req.omega_rad_s * (t - self._sweep_t0) - np.pi / 2) >= 0
-        sink.block({
-            "time_s": t, "z_ref_m": rows[:, kn.C_REF], "z_m": rows[:, kn.C_Z], "delta_f_hz": rows[:, kn.C_DF],
-            "u_v": rows[:, kn.C_U], "branch": np.where(rising, 0, 1),
-            "cycle": cycles(np.concatenate([[self._sweep_t0], t]), req.omega_rad_s)[1:],
-        })  # fmt: skip
-        self._sweep_rows += rows.shape[0]
-
     def _sweep_end(self, state: str, message: str) -> None:
         if self._sweep is None:
             return
-        sweep_id, sink, _ = self._sweep
-        self._sweep = None
+        sweep, self._sweep = self._sweep, None
         margins = sim_margins(self.sim)  # the simulator's true gap: what no real instrument can report
-        sink.done(state, message, {"n_samples": self._sweep_rows, **margins})
-        self._event("sweep_done", f"sweep {sweep_id} {state}: {message}", sweep_id=sweep_id, state=state, **margins)
+        sweep.sink.done(state, message, {"n_samples": sweep.n_samples, **margins})
+        sid = sweep.sweep_id
+        self._event("sweep_done", f"sweep {sid} {state}: {message}", sweep_id=sid, state=state, **margins)
 
     # --- state -------------------------------------------------------------------------------
     def _after_step(self) -> None:
@@ -522,7 +479,7 @@ class SimTarget:
 
     def _update_snapshot(self) -> None:
         s = self.sim
-        lo, hi = self.setpoint_range()
+        lo, hi = self.sim.probe.setpoint_range_hz
         last = s.switches[-1] if s.switches else None
         sup = self.sup
         st = LoopState(
@@ -536,7 +493,7 @@ class SimTarget:
             last_switch=None if last is None else SwitchInfo(
                 time_s=last["time_s"], from_controller=_ctl(last["from"]), to_controller=_ctl(last["to"]),
                 jump_v=last["jump_v"]),
-            last_fault=self.last_fault, sweep_id=self._sweep[0] if self._sweep else None,
+            last_fault=self.last_fault, sweep_id=self._sweep.sweep_id if self._sweep else None,
             limits=SafetyLimits(crash_delta_f_hz=s.crash_df, abort_abs_delta_f_hz=s.abort_df, u_min_v=s.u_min,
                                 u_max_v=s.u_max, fine_travel_m=s.fine_travel, setpoint_min_hz=lo,
                                 setpoint_max_hz=hi),
@@ -554,13 +511,8 @@ class SimTarget:
         return LoopStats(self.config.sample_rate_hz, self._misses, self._worst, int(self.sim.ist[kn.K]))
 
     def health(self) -> dict:
-        st = self.stats()
         return {
-            "target_online": self.online,
-            "loop_mode": self.mode,
-            "loop_rate_hz": st.loop_rate_hz,
-            "deadline_misses": st.deadline_misses,
-            "worst_lateness_s": st.worst_lateness_s,
+            **self.stats().health(self.online, self.mode),
             "sim_speed": self.speed,
             "loop_scheduling": self.scheduling,
         }

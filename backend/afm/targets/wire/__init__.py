@@ -12,6 +12,9 @@ executable form, used by both ends:
   :func:`parse`, which validates what arrives;
 - :mod:`~afm.targets.wire.connection`: :class:`Connection`, sending and
   receiving frames on a socket, the counts the watchdogs read, the hello check.
+
+Their public names are re-exported here: both ends write ``from afm.targets import
+wire`` and ``wire.Ack``, ``wire.HEARTBEAT_S``.
 """
 
 from afm.targets.wire.connection import POLL_S, Connection, read_hello
@@ -36,10 +39,6 @@ from afm.targets.wire.framing import (
     decode,
     encode,
     pack_array,
-    recv_payloads,
-    request_id,
-    unpack_array,
-    unpack_columns,
 )
 from afm.targets.wire.messages import (
     COMMANDS,
@@ -70,66 +69,5 @@ from afm.targets.wire.messages import (
     TargetHello,
     Telemetry,
     Upload,
-    finite_detail,
     parse,
 )
-
-__all__ = [
-    "CAPABILITIES",
-    "COMMANDS",
-    "HANDSHAKE_TIMEOUT_S",
-    "HEADER",
-    "HEARTBEAT_S",
-    "LINK_TIMEOUT_S",
-    "MAX_BAD_MESSAGES",
-    "MAX_BLOCK_SAMPLES",
-    "MAX_FRAME_BYTES",
-    "MAX_ORDER",
-    "POLL_S",
-    "PROTOCOL_VERSION",
-    "SEND_TIMEOUT_S",
-    "TO_BACKEND",
-    "TO_TARGET",
-    "WATCHDOG_S",
-    "WIRE_DTYPE",
-    "Ack",
-    "BackendHello",
-    "Bye",
-    "Connection",
-    "ControllerUpload",
-    "Error",
-    "Event",
-    "EventBody",
-    "ForcePidUpload",
-    "ForceSetpoint",
-    "FrameDecoder",
-    "FrameTooLarge",
-    "Land",
-    "LoopStatsMsg",
-    "Matrix",
-    "Ping",
-    "Refused",
-    "Retract",
-    "SafetyUpload",
-    "Selector",
-    "StartSweep",
-    "State",
-    "SupervisorUpload",
-    "SweepBlock",
-    "SweepDone",
-    "TargetHello",
-    "Telemetry",
-    "Upload",
-    "VersionMismatch",
-    "WireError",
-    "decode",
-    "encode",
-    "finite_detail",
-    "pack_array",
-    "parse",
-    "read_hello",
-    "recv_payloads",
-    "request_id",
-    "unpack_array",
-    "unpack_columns",
-]

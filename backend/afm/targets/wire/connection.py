@@ -22,20 +22,7 @@ from typing import Any
 
 from pydantic import BaseModel
 
-from afm.targets.wire.framing import (
-    HANDSHAKE_TIMEOUT_S,
-    MAX_BAD_MESSAGES,
-    MAX_FRAME_BYTES,
-    SEND_TIMEOUT_S,
-    FrameDecoder,
-    FrameTooLarge,
-    VersionMismatch,
-    WireError,
-    decode,
-    encode,
-    recv_payloads,
-)
-from afm.targets.wire.framing import PROTOCOL_VERSION as _VERSION
+from afm.targets.wire import framing
 
 log = logging.getLogger(__name__)
 
@@ -64,9 +51,9 @@ class Connection:
     #: the reason given when the peer closes the stream (a subclass names what that means on its side)
     peer_closed = "the peer closed the connection"
 
-    def __init__(self, sock: socket.socket, peer: str, decoder: FrameDecoder | None = None):
+    def __init__(self, sock: socket.socket, peer: str, decoder: framing.FrameDecoder | None = None):
         self.sock, self.peer = sock, peer
-        self.decoder = decoder if decoder is not None else FrameDecoder(MAX_FRAME_BYTES)
+        self.decoder = decoder if decoder is not None else framing.FrameDecoder(framing.MAX_FRAME_BYTES)
         self.alive = True
         self.last_rx = time.monotonic()
         #: monotonic time of the send in progress, None between sends (the watchdogs read it)
@@ -88,8 +75,8 @@ class Connection:
         try:
             if callable(msg) and not isinstance(msg, BaseModel):
                 msg = msg()
-            frame = encode(msg)
-        except (WireError, TypeError, ValueError) as exc:
+            frame = framing.encode(msg)
+        except (framing.WireError, TypeError, ValueError) as exc:
             log.error("cannot send to %s: %s", self.peer, exc)
             return True
         return self.send_frame(frame)
@@ -123,7 +110,7 @@ class Connection:
         on_payload: Callable[[bytes], Any],
         *,
         on_idle: Callable[[float], str | None] | None = None,
-        on_frame_too_large: Callable[[FrameTooLarge], Any] | None = None,
+        on_frame_too_large: Callable[[framing.FrameTooLarge], Any] | None = None,
         stop: threading.Event | None = None,
     ) -> str | None:
         """Read and frame until the connection ends; returns why, or None when it was closed elsewhere.
@@ -158,7 +145,7 @@ class Connection:
             self.last_rx = time.monotonic()
             try:
                 payloads = self.decoder.feed(data)
-            except FrameTooLarge as exc:
+            except framing.FrameTooLarge as exc:
                 if on_frame_too_large is not None:
                     on_frame_too_large(exc)
                 return f"protocol error: {exc}"
@@ -166,8 +153,8 @@ class Connection:
                 on_payload(p)
                 if not self.alive:
                     return None
-                if self.bad_messages > MAX_BAD_MESSAGES:
-                    return f"more than {MAX_BAD_MESSAGES} invalid messages from {self.peer}"
+                if self.bad_messages > framing.MAX_BAD_MESSAGES:
+                    return f"more than {framing.MAX_BAD_MESSAGES} invalid messages from {self.peer}"
         return None
 
     # --- what a watchdog sees ------------------------------------------------------------------
@@ -179,12 +166,12 @@ class Connection:
     def stalled_send(self, now: float) -> str | None:
         """The reason to drop a link whose send has not completed for :data:`SEND_TIMEOUT_S`, else None."""
         started = self.send_started
-        if started is not None and now - started > SEND_TIMEOUT_S:
-            return f"{self.peer} has not taken data for {SEND_TIMEOUT_S:g} s"
+        if started is not None and now - started > framing.SEND_TIMEOUT_S:
+            return f"{self.peer} has not taken data for {framing.SEND_TIMEOUT_S:g} s"
         return None
 
 
-def read_hello(sock: socket.socket, decoder: FrameDecoder, peer: str) -> tuple[dict[str, Any], list[bytes]]:
+def read_hello(sock: socket.socket, decoder: framing.FrameDecoder, peer: str) -> tuple[dict[str, Any], list[bytes]]:
     """Wait for the peer's first message, check it is a hello of this protocol version.
 
     Returns
@@ -202,12 +189,12 @@ def read_hello(sock: socket.socket, decoder: FrameDecoder, peer: str) -> tuple[d
     TimeoutError, OSError
         Nothing whole within :data:`HANDSHAKE_TIMEOUT_S`, or the peer went away.
     """
-    payloads = recv_payloads(sock, decoder, HANDSHAKE_TIMEOUT_S)
-    obj = decode(payloads[0])
+    payloads = framing.recv_payloads(sock, decoder, framing.HANDSHAKE_TIMEOUT_S)
+    obj = framing.decode(payloads[0])
     if obj["type"] == "error":
-        raise WireError(f"{peer} refused the connection: {obj.get('message')}", str(obj.get("code")))
+        raise framing.WireError(f"{peer} refused the connection: {obj.get('message')}", str(obj.get("code")))
     if obj["type"] != "hello":
-        raise WireError(f"the first message from {peer} must be 'hello', got {obj['type']!r}", "handshake")
-    if obj.get("protocol") != _VERSION:
-        raise VersionMismatch(obj.get("protocol"))
+        raise framing.WireError(f"the first message from {peer} must be 'hello', got {obj['type']!r}", "handshake")
+    if obj.get("protocol") != framing.PROTOCOL_VERSION:
+        raise framing.VersionMismatch(obj.get("protocol"))
     return obj, payloads[1:]

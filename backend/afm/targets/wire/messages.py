@@ -7,7 +7,6 @@ they receive with them (:func:`parse`); numbers are SI, arrays are packed by
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Mapping
 from typing import Annotated, Any, Literal
@@ -15,17 +14,10 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from afm.documents import plain_data
 from afm.simulation.discrete import DiscreteController
 from afm.targets.base import TELEMETRY_COLUMNS
-from afm.targets.wire.framing import (
-    MAX_ORDER,
-    WIRE_DTYPE,
-    WireError,
-    pack_array,
-    request_id,
-    unpack_array,
-    unpack_columns,
-)
+from afm.targets.wire import framing
 from afm_shared.schemas import SWEEP_RECORDED_COLUMNS, LoopState, SweepRequest
 from afm_shared.schemas.loop import SelectorPosition
 
@@ -46,15 +38,17 @@ def parse(obj: Mapping[str, Any], kinds: Mapping[str, type[BaseModel]]) -> BaseM
     kind = obj.get("type")
     model = kinds.get(kind) if isinstance(kind, str) else None
     if model is None:
-        raise WireError(
+        raise framing.WireError(
             f"unknown message type {kind!r} (expected one of {', '.join(sorted(kinds))})",
             "unknown_type",
-            request_id(obj),
+            framing.request_id(obj),
         )
     try:
         return model.model_validate(obj)
     except ValidationError as exc:
-        raise WireError(f"invalid {kind!r} message: {_first_problem(exc)}", "invalid", request_id(obj)) from None
+        raise framing.WireError(
+            f"invalid {kind!r} message: {_first_problem(exc)}", "invalid", framing.request_id(obj)
+        ) from None
 
 
 def _first_problem(exc: ValidationError) -> str:
@@ -76,25 +70,25 @@ class _Msg(BaseModel):
 class Matrix(_Msg):
     """A real matrix: ``shape`` [rows, cols], ``data`` rows*cols float64, row-major."""
 
-    shape: list[Annotated[int, Field(ge=1, le=MAX_ORDER + 1)]] = Field(min_length=2, max_length=2)
+    shape: list[Annotated[int, Field(ge=1, le=framing.MAX_ORDER + 1)]] = Field(min_length=2, max_length=2)
     data: bytes
 
     @model_validator(mode="after")
     def _check(self) -> Matrix:
         r, c = self.shape
-        if len(self.data) != r * c * WIRE_DTYPE.itemsize:
-            raise ValueError(f"{r}x{c} matrix needs {r * c * WIRE_DTYPE.itemsize} bytes, got {len(self.data)}")
-        if not np.isfinite(np.frombuffer(self.data, dtype=WIRE_DTYPE)).all():
+        if len(self.data) != r * c * framing.WIRE_DTYPE.itemsize:
+            raise ValueError(f"{r}x{c} matrix needs {r * c * framing.WIRE_DTYPE.itemsize} bytes, got {len(self.data)}")
+        if not np.isfinite(np.frombuffer(self.data, dtype=framing.WIRE_DTYPE)).all():
             raise ValueError("matrix holds non-finite values")
         return self
 
     @classmethod
     def of(cls, a: np.ndarray) -> Matrix:
         a = np.atleast_2d(np.asarray(a, dtype=float))
-        return cls(shape=list(a.shape), data=pack_array(a))
+        return cls(shape=list(a.shape), data=framing.pack_array(a))
 
     def array(self) -> np.ndarray:
-        return unpack_array(self.data).reshape(self.shape)
+        return framing.unpack_array(self.data).reshape(self.shape)
 
 
 class ControllerUpload(_Msg):
@@ -106,7 +100,7 @@ class ControllerUpload(_Msg):
     """
 
     name: Literal["c1", "c2"]
-    order: int = Field(ge=1, le=MAX_ORDER)
+    order: int = Field(ge=1, le=framing.MAX_ORDER)
     Phi_on: Matrix
     Gam_on: Matrix
     Phi_off: Matrix
@@ -116,7 +110,7 @@ class ControllerUpload(_Msg):
     Dcr: float
     ky: float
     ki: float
-    integrator: int = Field(ge=-1, le=MAX_ORDER - 1)
+    integrator: int = Field(ge=-1, le=framing.MAX_ORDER - 1)
 
     @model_validator(mode="after")
     def _shapes(self) -> ControllerUpload:
@@ -351,20 +345,20 @@ class Telemetry(_Msg):
     @field_validator("columns")
     @classmethod
     def _cols(cls, v: dict[str, bytes]) -> dict[str, bytes]:
-        unpack_columns(v, TELEMETRY_COLUMNS)
+        framing.unpack_columns(v, TELEMETRY_COLUMNS)
         return v
 
     @property
     def n(self) -> int:
-        return len(self.columns[TELEMETRY_COLUMNS[0]]) // WIRE_DTYPE.itemsize
+        return len(self.columns[TELEMETRY_COLUMNS[0]]) // framing.WIRE_DTYPE.itemsize
 
     def rows(self) -> np.ndarray:
         """``(n, len(TELEMETRY_COLUMNS))`` rows, for :class:`afm.targets.base.TelemetryRing`."""
-        return np.column_stack([unpack_array(self.columns[c]) for c in TELEMETRY_COLUMNS])
+        return np.column_stack([framing.unpack_array(self.columns[c]) for c in TELEMETRY_COLUMNS])
 
     @classmethod
     def of(cls, rows: np.ndarray, first_sample: int, dropped: int = 0) -> Telemetry:
-        cols = {c: pack_array(rows[:, i]) for i, c in enumerate(TELEMETRY_COLUMNS)}
+        cols = {c: framing.pack_array(rows[:, i]) for i, c in enumerate(TELEMETRY_COLUMNS)}
         return cls(first_sample=first_sample, dropped=dropped, send_time=time.time(), columns=cols)
 
 
@@ -419,12 +413,12 @@ class SweepBlock(_Msg):
     @field_validator("columns")
     @classmethod
     def _cols(cls, v: dict[str, bytes]) -> dict[str, bytes]:
-        unpack_columns(v, SWEEP_RECORDED_COLUMNS)
+        framing.unpack_columns(v, SWEEP_RECORDED_COLUMNS)
         return v
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The columns; ``branch`` and ``cycle`` back as integers."""
-        cols = {c: unpack_array(self.columns[c]) for c in SWEEP_RECORDED_COLUMNS}
+        cols = {c: framing.unpack_array(self.columns[c]) for c in SWEEP_RECORDED_COLUMNS}
         for c in ("branch", "cycle"):
             cols[c] = cols[c].astype(np.int64)
         return cols
@@ -445,22 +439,11 @@ TO_BACKEND: dict[str, type[_Msg]] = {
 }  # fmt: skip
 
 
-def finite_detail(v: Any, depth: int = 0) -> Any:
-    """A copy of an event's detail with non-finite floats as None (JSON clients refuse NaN).
+def finite_detail(v: Any) -> Any:
+    """A copy of an event's detail as plain data, non-finite floats None (JSON clients refuse NaN), other objects
+    as text, at most 8 levels deep.
 
     >>> finite_detail({"a": float("nan"), "b": [1.0, float("inf")]})
     {'a': None, 'b': [1.0, None]}
     """
-    if depth > 8:
-        raise ValueError("event detail nested too deeply")
-    if isinstance(v, float):
-        return v if math.isfinite(v) else None
-    if isinstance(v, dict):
-        return {str(k): finite_detail(x, depth + 1) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [finite_detail(x, depth + 1) for x in v]
-    if isinstance(v, np.generic):
-        return finite_detail(v.item(), depth + 1)
-    if v is None or isinstance(v, bool | int | str):
-        return v
-    return str(v)
+    return plain_data(v, unknown=str, max_depth=8)

@@ -1,0 +1,55 @@
+"""The force PID tuned on a curve a landing measured (paper Fig. 20b), as plans run it.
+
+The supervisor's ``tune_pid`` action records the characterisation phases and
+hands the rows to :func:`tune_on_curve`; in live use that runs on a
+background thread (tens of ms of python-control), never on the loop's.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from afm.design.document import controller_from_doc, model_from_doc
+from afm.protocols.loop import C_DF, C_REF, C_Z
+from afm.protocols.sweep import piecewise_slopes
+from afm.synthesis.pid import SlopeSchedule, local_slope, tune_force_pid
+from afm_shared.schemas import DesignDocument
+
+
+def tune_on_curve(design: DesignDocument, data: np.ndarray, setpoint_hz: float, pll_time_constant_s: float) -> dict:
+    """PID gains for the local slope at ``setpoint_hz`` of recorded rows, the PLL's lag in the model.
+
+    Returns the scalars of the tuning and, under ``"schedule"``, the
+    :class:`~afm.synthesis.pid.SlopeSchedule` of the measured curve (the
+    slope at every setpoint, for the retune when the setpoint changes).
+    Tens of ms of python-control: off the real-time thread in live use.
+    """
+    t0 = time.perf_counter()
+    # the curve as the force PID sees it: from its output (controller 2's reference) to the measured Delta-f
+    z, df = data[:, C_REF], data[:, C_DF]
+    slope = local_slope(z, df, setpoint_hz)
+    fp = design.spec.force_pid
+    pid = tune_force_pid(
+        controller_from_doc(design.c2),
+        model_from_doc(design.c2.nominal),
+        slope,
+        pll_time_constant_s=pll_time_constant_s,
+        response_time_target_s=fp.response_time_target_s,
+        response_time_min_s=fp.response_time_min_s,
+        phase_margin_deg=fp.phase_margin_deg,
+    )
+    schedule = SlopeSchedule.from_curve(z, df, pid)
+    return {
+        "kp_m_per_hz": pid.kp_m_per_hz,
+        "ki_m_per_hz_s": pid.ki_m_per_hz_s,
+        "slope_hz_per_m": slope,
+        "setpoint_hz": float(setpoint_hz),
+        "max_slope_hz_per_m": piecewise_slopes(data[:, C_Z], df).max_slope_hz_per_m,
+        "pll_time_constant_s": float(pll_time_constant_s),
+        "phase_margin_deg": pid.phase_margin_deg,
+        "response_time_s": pid.response_time_s,
+        "tuning_time_s": time.perf_counter() - t0,
+        "schedule": schedule,
+    }

@@ -35,6 +35,7 @@ MODE_STYLE: dict[str, tuple[str, str]] = {
     "in_contact_region": ("Landed: controller 2 holds the tip", GREEN),
     "force_control": ("Force control", PURPLE),
     "sweeping": ("Force-distance sweep", TEAL),
+    "identifying": ("Identification experiments", TEAL),
     "retracting": ("Retracting", YELLOW),
     "fault": ("Fault: tip retracted", RED),
     "offline": ("Instrument offline", RED),

@@ -261,8 +261,11 @@ def test_schemathesis_run_with_every_check_passes(tmp_path):
     name but no lease id: once a generated request holds the lease the
     others are answered 409 (documented), which every check accepts. A
     service of its own: the lease its requests leave taken lapses with it.
+    The lease lasts the whole run: with the default 30 s it lapsed half-way
+    on a loaded machine (a run of 45 s), and which requests met the lease
+    and which the validation of their body depended on the machine's speed.
     """
-    with serve_cli(tmp_path / "data") as service:
+    with serve_cli(tmp_path / "data", "--lease-s", "3600") as service:
         run = subprocess.run(
             [
                 str(Path(sys.executable).with_name("schemathesis")), "run", f"{service.url}/openapi.json",

@@ -191,6 +191,9 @@ def afm(*args, env=None):
         (["--target", "hardware"], "--target: target must be"),
         (["--sim-speed", "20"], "sim_speed (simulated seconds per second) must be a number between 1 and 10, got 20"),
         (["--sim-speed", "fast"], "--sim-speed: invalid float value: 'fast'"),
+        (["--lease-s", "0"], "lease duration must be between 0 and 3600 s, got 0.0"),
+        (["--lease-s", "7200"], "lease duration must be between 0 and 3600 s, got 7200.0"),
+        (["--lease-s", "nan"], "lease duration must be between 0 and 3600 s, got nan"),
     ],
 )
 def test_serve_refuses_bad_options(args, message, tmp_path):

@@ -143,7 +143,7 @@ def test_the_upload_is_the_simulators_own_discretisation(design, upload):
     assert len(frame) < MAX_FRAME_BYTES
     back = parse(decode(frame[4:]), TO_TARGET)
     assert back == upload
-    assert set(back.supervisor.protocols) == {"protocol-i", "protocol-ii", "protocol-iii"}
+    assert set(back.supervisor.protocols) == {"protocol-i", "protocol-ii", "protocol-iii", "identification"}
     assert back.safety.crash_delta_f_hz == -1.0 and back.safety.fine_travel_m == 1.5e-6
     wrong = upload.model_dump()
     wrong["controllers"]["c1"]["Phi_on"]["shape"] = [4, 4]

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import tempfile
+import time
 from pathlib import Path
 
 from afm.cli import check_output_file
@@ -15,9 +17,21 @@ def register(sub) -> None:
         help="identify the actuator (modes, delay, static-gain range) from measurement records",
         description="Fit the actuator model the robust synthesis designs on from records in afm-record-csv/1 "
         "(time_s, u_v, z_m): dynamics records (small-signal excitation) give the modes and the delay, hysteresis "
-        "records (quasi-static sweeps) the static gain's range. docs/identification.md explains the method.",
+        "records (quasi-static sweeps) the static gain's range. --target runs the identification experiments on the "
+        "instrument and fits their records; docs/identification.md explains the method.",
     )
-    p.add_argument("--from", dest="records", type=Path, nargs="+", required=True, metavar="CSV", help="records")
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument("--from", dest="records", type=Path, nargs="+", metavar="CSV", help="records")
+    source.add_argument(
+        "--target",
+        metavar="TARGET",
+        help="run the experiments (the 'identification' plan) on 'sim' (the simulated AFM, --sim for its settings) "
+        "or tcp://HOST:PORT (a board or afm target-emulator) with the tip retracted",
+    )
+    p.add_argument("--sim", type=Path, metavar="FILE", help="with --target sim: simulation settings (afm-sim/1)")
+    p.add_argument(
+        "--records-dir", type=Path, metavar="DIR", help="with --target: keep the experiments' records here (CSV)"
+    )
     p.add_argument("--out", type=Path, required=True, help="write the identified actuator model (JSON) here")
     p.add_argument("--base", type=Path, help="actuator file the limits (amplifier, travel, encoder) come from")
     p.add_argument("--modes", type=int, default=3, help="modes to fit in each dynamics record (default 3)")
@@ -46,7 +60,14 @@ def run_identify(args) -> int:
         raise AFMError(f"--modes must be between 1 and 10, got {args.modes}")
     check_output_file(args.out)
     base = load_actuator(args.base)
-    result = identify(read_records(args.records), base, n_modes=args.modes, name=args.name)
+    if args.target is None:
+        records = read_records(args.records)
+    else:
+        records = _run_experiments(args)
+    t0 = time.perf_counter()
+    result = identify(records, base, n_modes=args.modes, name=args.name)
+    if args.target is not None:
+        print(f"fit: {time.perf_counter() - t0:.1f} s")
     a = result.actuator
     args.out.write_text(json.dumps(a.model_dump(mode="json"), indent=2) + "\n")
     fs = ", ".join(f"{x.name} {x.fundamental_hz:.1f} Hz" for x in a.actuators)
@@ -66,6 +87,43 @@ def run_identify(args) -> int:
         print(f"evidence: {args.report / 'evidence.json'} and figures")
     print(f"wrote {args.out}")
     return 0
+
+
+def _run_experiments(args) -> list:
+    """The identification plan on the named target; its records (kept in ``--records-dir`` if given)."""
+    from afm.design import load_design
+    from afm.identification.experiments import run_on_simulator, run_on_target
+    from afm.service.settings import SettingsError, parse_target
+
+    if args.sim is not None and args.target != "sim":
+        raise AFMError("--sim goes with --target sim (a hardware target has its own instrument)")
+    try:
+        spec = parse_target(args.target)
+    except SettingsError as exc:
+        raise AFMError(f"--target: {exc}") from None
+    folder = args.records_dir or Path(tempfile.mkdtemp(prefix="afm-identify-"))
+    design = load_design()
+    t0 = time.perf_counter()
+    if spec.kind == "sim":
+        from afm.simulation.config import load_sim_config
+
+        records, run_s = run_on_simulator(load_sim_config(args.sim), design, folder)
+    else:
+        from afm.targets.remote import RemoteTarget
+
+        target = RemoteTarget(spec.host, spec.port, design, "paper-default")
+        target.start()
+        try:
+            deadline = time.monotonic() + 30.0
+            while not target.online:
+                if time.monotonic() > deadline:
+                    raise AFMError(f"the target at {spec.address} did not come online in 30 s: {target.last_error}")
+                time.sleep(0.05)
+            records, run_s = run_on_target(target, folder)
+        finally:
+            target.stop()
+    print(f"experiments: {run_s:.1f} s on the instrument ({time.perf_counter() - t0:.1f} s here); records in {folder}")
+    return records
 
 
 def run_validate(args) -> int:

@@ -55,6 +55,12 @@ def register(sub) -> None:
         help="data folder: database and operator token (default $AFM_DATA_DIR or ~/.local/share/afm)",
     )
     p.add_argument(
+        "--lease-s",
+        type=float,
+        metavar="S",
+        help="how long operator control lasts without a command from its holder (default 30 s, at most 3600)",
+    )
+    p.add_argument(
         "--allowed-host",
         action="append",
         metavar="NAME",
@@ -90,6 +96,7 @@ def run_serve_cmd(args) -> int:
         data_dir=args.data,
         sim_file=args.sim,
         sim_speed=args.sim_speed,
+        lease_s=args.lease_s,
         allowed_hosts=tuple(args.allowed_host) if args.allowed_host else None,
     )
     if settings.sim_file is not None:  # a bad file is exit 2 before anything is bound or imported

@@ -26,6 +26,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Literal, get_args
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from afm.documents import read_json, validate_document
@@ -47,7 +48,14 @@ EventName = Literal["contact_detected", "contact_threshold", "not_found"]
 #: what a phase tells the operator the loop is doing (``afm_shared``'s loop modes but the loop's own
 #: ``fault`` and ``offline``, which no plan can declare)
 PhaseMode = Literal[
-    "approaching", "landing", "in_contact_region", "force_control", "sweeping", "retracting", "retracted"
+    "approaching",
+    "landing",
+    "in_contact_region",
+    "force_control",
+    "sweeping",
+    "identifying",
+    "retracting",
+    "retracted",
 ]
 
 
@@ -149,6 +157,56 @@ class Action(_Strict):
     from_phases: list[str] = []
 
 
+class Excitation(_Strict):
+    """A small-signal voltage added to the online controller's output: the input of an identification experiment.
+
+    ``multisine``: one period of ``period_s`` with a line every ``1 / period_s``
+    Hz from ``f_min_hz`` to ``f_max_hz``, all of one amplitude, random phases
+    (``seed``), scaled to ``rms_v``, repeated while the phase runs. The safety
+    rules hold as in any phase (the voltage limits clip it); a retract stops it.
+
+    >>> w = Excitation(rms_v=1.0, f_min_hz=20.0, f_max_hz=22000.0).waveform(2e-5)
+    >>> w.size, round(float(w.std()), 6), round(abs(float(w.mean())), 12)
+    (5000, 1.0, 0.0)
+    """
+
+    kind: Literal["multisine"] = "multisine"
+    rms_v: float = Field(gt=0, le=5.0)
+    f_min_hz: float = Field(gt=0, le=1e6)
+    f_max_hz: float = Field(gt=0, le=1e6)
+    period_s: float = Field(default=0.1, ge=1e-3, le=10.0)
+    seed: int = Field(default=0, ge=0, le=2**32 - 1)
+
+    @model_validator(mode="after")
+    def _band(self) -> Excitation:
+        if math.ceil(self.f_min_hz * self.period_s) > math.floor(self.f_max_hz * self.period_s):
+            raise ValueError(
+                f"no line between f_min_hz {self.f_min_hz:g} and f_max_hz {self.f_max_hz:g}: the lines are "
+                f"{1 / self.period_s:g} Hz apart (1 / period_s)"
+            )
+        return self
+
+    def waveform(self, dt_s: float) -> np.ndarray:
+        """One period sampled every ``dt_s``: V, zero mean, RMS ``rms_v``.
+
+        Raises
+        ------
+        ProtocolError
+            ``f_max_hz`` at or above the loop's Nyquist frequency.
+        """
+        if self.f_max_hz >= 0.5 / dt_s:
+            raise ProtocolError(
+                f"the excitation's f_max_hz {self.f_max_hz:g} Hz is at or above the loop's Nyquist frequency "
+                f"{0.5 / dt_s:g} Hz"
+            )
+        n = round(self.period_s / dt_s)
+        lines = np.arange(math.ceil(self.f_min_hz * self.period_s), math.floor(self.f_max_hz * self.period_s) + 1)
+        spectrum = np.zeros(n // 2 + 1, complex)
+        spectrum[lines] = np.exp(1j * np.random.default_rng(self.seed).uniform(0.0, 2 * math.pi, lines.size))
+        w = np.fft.irfft(spectrum, n)
+        return w * (self.rms_v / w.std())
+
+
 class Phase(_Strict):
     name: str = Field(min_length=1, max_length=64, pattern=r"^[a-z0-9_\-]+$")
     description: str = ""
@@ -163,6 +221,9 @@ class Phase(_Strict):
     record: bool = Field(default=False, description="keep this phase's samples as characterisation data")
     max_visits: int = Field(default=100000, ge=1)
     landed: bool = Field(default=False, description="the tip is held inside the force region in this phase")
+    excitation: Excitation | None = Field(
+        default=None, description="identification: a voltage excitation added to the online controller's output"
+    )
 
     @model_validator(mode="after")
     def _check(self) -> Phase:
@@ -173,6 +234,8 @@ class Phase(_Strict):
                 raise ValueError("a force-control phase needs setpoint_hz (a value in Hz or 'current')")
             if isinstance(self.setpoint_hz, float):
                 _finite(self.setpoint_hz, "setpoint_hz")
+            if self.excitation is not None:
+                raise ValueError("a force-control phase cannot carry an excitation: it regulates the force")
         elif self.reference is None:
             raise ValueError(f"phase {self.name!r} with {self.controller} online needs a reference")
         return self
@@ -249,25 +312,37 @@ class Protocol(_Strict):
         return [p.name for p in self.phases].index(name)
 
 
+def _bundled(folder: str) -> dict[str, Path]:
+    base = resources.files("afm") / "data" / "protocols"
+    where = base / folder if folder else base
+    return {p.name.removesuffix(".json"): Path(str(p)) for p in where.iterdir() if p.name.endswith(".json")}
+
+
 def preset_protocols() -> list[str]:
-    folder = resources.files("afm") / "data" / "protocols"
-    return sorted(p.name.removesuffix(".json") for p in folder.iterdir() if p.name.endswith(".json"))
+    """The paper's protocols, bundled: ``protocol-i``, ``protocol-ii``, ``protocol-iii``."""
+    return sorted(_bundled(""))
+
+
+def experiment_plans() -> list[str]:
+    """The other bundled plans, run from the retracted state too: ``identification`` (the commissioning experiments)."""
+    return sorted(_bundled("experiments"))
 
 
 def preset_protocol_documents() -> dict[str, dict]:
-    """Every bundled ``afm-protocol/1`` document as data, by name (what a backend uploads to a target)."""
-    return {name: load_protocol(name).model_dump(mode="json") for name in preset_protocols()}
+    """Every bundled plan (the paper's protocols and the experiments) as data, by name: what a backend uploads."""
+    return {name: load_protocol(name).model_dump(mode="json") for name in preset_protocols() + experiment_plans()}
 
 
 def load_protocol(name_or_path: str | Path) -> Protocol:
-    """A bundled protocol by name (``protocol-i``, ``protocol-ii``, ``protocol-iii``) or a user's file."""
+    """A bundled plan by name (``protocol-i`` .. ``protocol-iii``, ``identification``) or a user's file."""
     s = str(name_or_path)
-    if s in preset_protocols():
-        p = Path(str(resources.files("afm") / "data" / "protocols" / f"{s}.json"))
+    bundled = {**_bundled(""), **_bundled("experiments")}
+    if s in bundled:
+        p = bundled[s]
     else:
         p = Path(s)
         if not p.suffix == ".json" and not p.exists():
-            raise ProtocolError(f"unknown protocol {s!r}; presets: {', '.join(preset_protocols())}, or a .json file")
+            raise ProtocolError(f"unknown protocol {s!r}; bundled: {', '.join(sorted(bundled))}, or a .json file")
     return parse_protocol(read_json(p, "protocol file", ProtocolError), str(p))
 
 

@@ -243,6 +243,7 @@ class Supervisor:
         s = self.sim
         if name == "end":
             s.set_exits([])
+            s.set_excitation(None)
             self.state = "done"
             self.message = f"{self.protocol.name} finished in phase {self.current.name if self.current else '-'}"
             self.emit("protocol_done", self.message)
@@ -273,6 +274,7 @@ class Supervisor:
                 s.set_force_control(False)
             s.switch_to(phase.controller)
             self._set_reference(phase.reference)
+        s.set_excitation(phase.excitation.waveform(s.dt) if phase.excitation is not None else None)
         exits = [Exit(e.when.signal, e.when.op, self._value(e.when.value), e.when.hold_s) for e in phase.exits]
         s.set_exits(exits)
         s.set_phase_code(self.phase_names.index(name), recording=phase.record)
@@ -425,6 +427,7 @@ class Supervisor:
         self._enter_retract()
 
     def _enter_retract(self) -> None:
+        self.sim.set_excitation(None)
         if self.sim.withdrawing:  # the loop's open-loop withdraw goes on; the retract sequence follows its re-arm
             self.current = self.phases["sensor-withdraw"]
             self.sim.set_exits([])

@@ -403,6 +403,7 @@ class Simulator:
         self.fs[kn.SETPOINT] = self.probe.contact_threshold_hz
         self.gap0 = cfg.sample.initial_gap_m + cfg.sample.initial_coarse_m
         self.refp = np.zeros(8)
+        self.excitation = np.zeros(0)  # one period of an identification's input (V); empty: none
         self.ex_sig = np.zeros(MAX_EXITS, dtype=np.int64)
         self.ex_op = np.zeros(MAX_EXITS, dtype=np.int64)
         self.ex_val = np.zeros(MAX_EXITS)
@@ -589,6 +590,24 @@ class Simulator:
         self.refp[1 : 1 + len(vals)] = vals
         self.fs[kn.PHASE_T0] = self.time_s
 
+    def set_excitation(self, waveform_v: np.ndarray | None) -> None:
+        """Add one period of ``waveform_v`` (V, repeated) to the online controller's output; None stops it.
+
+        The safety rules hold as without it: the voltage limits clip the sum and a retract stops it.
+
+        Raises
+        ------
+        ValueError
+            Not a 1-D array of finite voltages.
+        """
+        if waveform_v is None:
+            self.excitation = np.zeros(0)
+            return
+        w = np.asarray(waveform_v, dtype=float)
+        if w.ndim != 1 or not np.isfinite(w).all():
+            raise ValueError("an excitation must be a 1-D array of finite voltages")
+        self.excitation = np.ascontiguousarray(w)
+
     def set_exits(self, exits: list[Exit]) -> None:
         """Exit conditions from now on (the first that holds for its ``hold_s`` stops :meth:`advance`)."""
         if len(exits) > MAX_EXITS:
@@ -746,6 +765,7 @@ class Simulator:
         controller 2 back once the readings are valid).
         """
         self.ist[kn.FORCE] = 0
+        self.excitation = np.zeros(0)
         if not self.withdrawing:
             self.switch_to("c2")
             self.set_reference("hold", value=0.0)
@@ -869,7 +889,7 @@ class Simulator:
             self.probe.contact_threshold_hz,
             self.quant, self.u_min, self.u_max, cfg.saturation.enabled, self.gap0, self._drift,
             cfg.coarse.step_m / cfg.coarse.step_duration_s,
-            self.refp, self.ex_sig, self.ex_op, self.ex_val, self.ex_hold, self.ex_since, self.n_exits,
+            self.refp, self.excitation, self.ex_sig, self.ex_op, self.ex_val, self.ex_hold, self.ex_since, self.n_exits,
             self.crash_df, self.abort_df, self.fine_travel, self.dt,
             rec, self.decimation, self.faults, self.faults.shape[0], self._sfp,
             self._gfp, self._est[0], self._est[1], self._est[2], self.est_s, self._est_unit,

@@ -247,6 +247,7 @@ def run(
     drift,
     coarse_speed,
     refp,
+    exc,
     ex_sig,
     ex_op,
     ex_val,
@@ -720,6 +721,8 @@ def run(
             fs[U1] = u1
             fs[U2] = u2
             u_cmd = u1 if on == 0 else u2
+            if exc.size > 0 and ist[RETRACT] == 0:  # an identification's excitation, on top of the controller's
+                u_cmd += exc[k % exc.size]
             fs[U_CMD] = u_cmd
             u = u_cmd
             if sat_on:

@@ -303,7 +303,7 @@ class SimTarget(EventSource):
             self.detection_z = self.threshold_z = None
             self._supervise(protocol)
             self._tuner = self.sup
-            self.mode = "approaching"
+            self.mode = protocol.phase(protocol.start).mode
 
         self._call(go)
 

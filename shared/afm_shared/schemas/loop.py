@@ -22,6 +22,7 @@ LoopMode = Literal[
     "in_contact_region",  # landed: controller 2 holds the tip inside the force region
     "force_control",  # the selector is on force control: constant Delta-f regulation
     "sweeping",  # a force-distance characterisation sweep is running
+    "identifying",  # the identification experiments: the fine stage extended far from the sample, excited
     "retracting",  # retract in progress (operator, protocol or safety)
     "fault",  # a safety rule tripped; the tip was retracted; see last_fault
     "offline",  # hardware target not reachable

@@ -1,0 +1,227 @@
+"""The identification experiments the product runs on its own instrument: plan, records, fit, design.
+
+The instrument's stage is hidden from everything but the simulated
+instrument (``--actuator`` of the emulator, ``actuator_file`` of the
+simulation settings): its modes moved, damped otherwise and weighted
+otherwise than the bundled, the stiffest stage of the file replaced by the
+softest, another gain box and delay. The truth it is compared with comes
+from the file and the simulator's hysteresis rule, which ``afm identify``
+never reads: it sees the records of its experiments only.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from afm.design import load_design, load_preset
+from afm.design.build import analyse
+from afm.design.document import controller_from_doc
+from afm.identification.experiments import PLAN, records_from_samples, run_on_simulator
+from afm.identification.records import IdentificationError
+from afm.model.actuator import default_actuator_path, load_actuator
+from afm.model.plant import ModelSet, actuator_model
+from afm.protocols.plan import Excitation, ProtocolError, load_protocol, parse_protocol
+from afm.protocols.supervisor import Supervisor, sim_margins
+from afm.simulation.config import load_sim_config
+from afm.simulation.engine import Simulator
+from afm.simulation.hysteresis import hysteresis_for_gain
+from tests.targets.conftest import emulator
+
+GAIN = 20e-9  # m/V: the stage's own static gain (bundled nominal: 12.4 nm/V)
+BOX = (18e-9, 26e-9)
+DELAY_S = 0.1e-3
+MODES = ((1.0, 0.03, 0.80), (2.5, 0.02, 0.14), (5.0, 0.012, 0.06))  # ratio, damping, participation
+
+
+def own_stage(folder: Path) -> Path:
+    """The hidden stage's ``afm-actuator/1`` file: the simulated stage is its actuator 1, at 2.64 kHz."""
+    raw = json.loads(default_actuator_path().read_text())
+    for a in raw["actuators"]:
+        a["fundamental_hz"] *= 1.2
+    raw["modes"] = [{"frequency_ratio": r, "damping_ratio": z, "participation": p} for r, z, p in MODES]
+    raw["static_gain_m_per_v"] = {"min": BOX[0], "max": BOX[1], "count": 3}
+    raw["nominal"] = {"actuator": 1, "static_gain_m_per_v": GAIN, "delay_s": DELAY_S}
+    path = folder / "own-stage.json"
+    path.write_text(json.dumps(raw))
+    return path
+
+
+def truth(stage_file: Path) -> dict:
+    """What the simulated instrument does with that file: its fundamental, modes, gain range and delay."""
+    params = load_actuator(stage_file)
+    hc = load_sim_config().hysteresis
+    h = hysteresis_for_gain(GAIN, hc.slope_spread, *BOX, hc.n_operators, hc.max_threshold_v, hc.reference_excursion_m)
+    return {
+        "fundamental_hz": params.actuators[0].fundamental_hz,
+        "slopes": (h.slope_min, h.slope_max),
+        "delay_s": DELAY_S,
+        "params": params,
+    }
+
+
+def afm(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "afm.cli", *args], capture_output=True, text=True, timeout=600, cwd=cwd
+    )
+
+
+def assert_identified(identified_file: Path, true: dict) -> None:
+    """The issue's accuracy: fundamental 3 %, static-gain range 5 %, delay 20 us, damping 30 %."""
+    a = load_actuator(identified_file)
+    assert abs(a.actuators[0].fundamental_hz / true["fundamental_hz"] - 1) < 0.03, a.actuators
+    lo, hi = true["slopes"]
+    g = a.static_gain_m_per_v
+    assert abs(g.min / lo - 1) < 0.05 and abs(g.max / hi - 1) < 0.05, (g, lo, hi)
+    assert a.delay_s.min - 20e-6 <= true["delay_s"] <= a.delay_s.max + 20e-6, a.delay_s
+    for m, (ratio, zeta, _) in zip(a.modes, MODES, strict=True):
+        assert abs(m.frequency_ratio / ratio - 1) < 0.03 and abs(m.damping_ratio / zeta - 1) < 0.30, (m, ratio, zeta)
+
+
+@pytest.mark.slow
+def test_the_experiments_over_tcp_find_the_hidden_stage_and_a_design_on_it_meets_the_specs_on_the_truth(tmp_path):
+    stage = own_stage(tmp_path)
+    true = truth(stage)
+    with emulator(actuator=stage) as em:
+        r = afm("identify", "--target", f"tcp://{em.address}", "--out", "identified.json",
+                "--records-dir", "records", cwd=tmp_path)  # fmt: skip
+    print(r.stdout)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "experiments:" in r.stdout and sorted(p.name for p in (tmp_path / "records").iterdir()) == [
+        "dynamics.csv",
+        "hysteresis.csv",
+    ]
+    assert_identified(tmp_path / "identified.json", true)
+
+    r = afm("design", "--preset", "paper", "--actuator", "identified.json", "--out", "design.json", "--quiet",
+            cwd=tmp_path)  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr  # c1 and c2 meet every spec on the identified box
+    doc = load_design(tmp_path / "design.json")
+    spec = load_preset("paper")
+    # the true stage at five gains of its true range, at its true delay: what the design never saw
+    models = ModelSet.of(
+        [actuator_model(true["params"], true["fundamental_hz"], k, DELAY_S, actuator=1)
+         for k in np.linspace(*true["slopes"], 5)]
+    )  # fmt: skip
+    for name in ("c1", "c2"):
+        _, check, _ = analyse(
+            models, controller_from_doc(getattr(doc, name)), getattr(spec, name).specs, spec.analysis_steps,
+            1.0 / spec.implementation.sample_rate_hz,
+        )  # fmt: skip
+        failing = [(models[i].label(), check.reasons[i]) for i in np.flatnonzero(~check.passes)]
+        assert not failing, f"{name} misses the paper's specs on the true stage: {failing}"
+
+
+def test_the_experiments_on_the_simulator_find_its_hidden_stage(tmp_path):
+    stage = own_stage(tmp_path)
+    sim = tmp_path / "sim.json"
+    sim.write_text(json.dumps({"format": "afm-sim/1", "actuator_file": str(stage)}))
+    r = afm("identify", "--target", "sim", "--sim", str(sim), "--out", "identified.json", cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert_identified(tmp_path / "identified.json", truth(stage))
+
+
+def test_a_sample_within_the_range_stops_the_experiments_before_any_excitation_and_nothing_is_fitted(tmp_path):
+    config = load_sim_config()
+    config = config.model_copy(update={"sample": config.sample.model_copy(update={"initial_gap_m": 0.5e-6})})
+    sim = Simulator(load_design(), config=config)
+    run = Supervisor(sim, load_protocol(PLAN)).run()
+    visited = [e["detail"].get("phase") for e in run.events if e["kind"] == "protocol_phase"]
+    assert "too-close" in visited and "dynamics" not in visited, visited
+    assert not sim_margins(sim)["touched"] and sim_margins(sim)["margin_m"] > 0, sim_margins(sim)
+    assert run.state == "done" and sim.fine_retracted
+    r = run.records
+    from afm.simulation import kernel as kn
+
+    with pytest.raises(IdentificationError, match="withdraw the coarse stage"):
+        records_from_samples(r[:, kn.C_T], r[:, kn.C_U], r[:, kn.C_Z], r[:, kn.C_PHASE], run.phase_names, tmp_path)
+
+    close = tmp_path / "close.json"
+    close.write_text(json.dumps({"format": "afm-sim/1", "sample": {"initial_gap_m": 0.5e-6}}))
+    r = afm("identify", "--target", "sim", "--sim", str(close), "--out", "identified.json", cwd=tmp_path)
+    assert r.returncode == 2 and "withdraw the coarse stage" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert not (tmp_path / "identified.json").exists()
+
+
+def test_a_record_with_samples_lost_is_refused_not_fitted(tmp_path):
+    recs, _ = run_on_simulator(load_sim_config(), load_design(), tmp_path / "whole")
+    assert [r.experiment for r in recs] == ["dynamics", "hysteresis"]
+    sim = Simulator(load_design())
+    run = Supervisor(sim, load_protocol(PLAN)).run()
+    r = run.records
+    from afm.simulation import kernel as kn
+
+    keep = np.ones(r.shape[0], bool)
+    dyn = np.flatnonzero(np.asarray(run.phase_names)[r[:, kn.C_PHASE].astype(int)] == "dynamics")
+    keep[dyn[dyn.size // 2 : dyn.size // 2 + 3]] = False  # three samples lost on the way
+    r = r[keep]
+    with pytest.raises(IdentificationError, match=r"dynamics\.csv: time_s must increase by one sampling period"):
+        records_from_samples(r[:, kn.C_T], r[:, kn.C_U], r[:, kn.C_Z], r[:, kn.C_PHASE], run.phase_names, tmp_path)
+
+
+def test_the_excitation_reaches_the_stage_and_a_retract_stops_it():
+    from afm.simulation import kernel as kn
+
+    w = Excitation(rms_v=1.0, f_min_hz=20.0, f_max_hz=22_000.0).waveform(2e-5)
+    u = []
+    for excited in (False, True):  # the same instrument (same seed), with and without the excitation
+        sim = Simulator(load_design())
+        sim.set_reference("hold", value=0.4e-6)
+        sim.advance(20_000)
+        sim.set_excitation(w if excited else None)
+        sim.advance(w.size)  # one period to settle
+        u.append(sim.advance(w.size)[2].data[:, kn.C_U])
+    # what the excitation adds to the voltage the stage gets: its 1 V rms (the loop's reaction is slow)
+    assert 0.9 < (u[1] - u[0]).std() < 1.2, (u[1] - u[0]).std()
+    sim.retract()
+    assert sim.excitation.size == 0
+    with pytest.raises(ValueError, match="finite voltages"):
+        sim.set_excitation(np.array([0.0, np.nan]))
+
+
+@pytest.mark.parametrize(
+    ("excitation", "message"),
+    [
+        ({"rms_v": 0.0, "f_min_hz": 20.0, "f_max_hz": 1e3}, "rms_v"),
+        ({"rms_v": 6.0, "f_min_hz": 20.0, "f_max_hz": 1e3}, "rms_v"),
+        ({"rms_v": 1.0, "f_min_hz": 21.0, "f_max_hz": 29.0}, "no line between f_min_hz 21 and f_max_hz 29"),
+        ({"rms_v": 1.0, "f_min_hz": 2e3, "f_max_hz": 1e3}, "no line between"),
+    ],
+)
+def test_a_bad_excitation_is_refused_naming_it(excitation, message):
+    raw = load_protocol(PLAN).model_dump(mode="json")
+    phase = next(p for p in raw["phases"] if p["name"] == "dynamics")
+    phase["excitation"] = {"kind": "multisine", **excitation}
+    with pytest.raises(ProtocolError, match=message):
+        parse_protocol(raw, "plan")
+
+
+def test_an_excitation_beyond_the_loops_nyquist_or_on_force_control_is_refused():
+    with pytest.raises(ProtocolError, match="at or above the loop's Nyquist frequency 25000 Hz"):
+        Excitation(rms_v=1.0, f_min_hz=20.0, f_max_hz=30_000.0).waveform(2e-5)
+    raw = load_protocol("protocol-iii").model_dump(mode="json")
+    force = next(p for p in raw["phases"] if p["controller"] == "force")
+    force["excitation"] = {"rms_v": 1.0, "f_min_hz": 20.0, "f_max_hz": 1e3}
+    with pytest.raises(ProtocolError, match="force-control phase cannot carry an excitation"):
+        parse_protocol(raw, "plan")
+
+
+def test_the_experiments_refuse_to_start_unless_the_tip_is_retracted(tmp_path):
+    from afm.identification.experiments import run_on_target
+    from afm.targets.sim import SimTarget
+    from tests.service.conftest import SIM_SPEED
+
+    target = SimTarget(load_design(), "paper-default", speed=SIM_SPEED)
+    target.start()
+    try:
+        target.land("protocol-iii")
+        with pytest.raises(IdentificationError, match="did not start the experiments: cannot land while approaching"):
+            run_on_target(target, tmp_path)
+        assert target.state().protocol == "protocol-iii"  # the landing goes on, untouched
+    finally:
+        target.stop()

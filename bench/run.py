@@ -13,6 +13,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # one-core figures
 
+import bench_identification
 import bench_security
 import bench_service
 import bench_simulation
@@ -52,6 +53,14 @@ def main() -> None:
         f"{m['speedup_vs_python_control']:.0f}x; {m['per_sample_s'] * 1e9:.0f} ns per sample, "
         f"{m['ratio_to_lower_bound']:.0f}x the arithmetic lower bound "
         f"({m['state_update_macs_per_sample']} multiply-adds at {m['core_fma_per_s'] / 1e9:.0f} G/s)"
+    )
+    idf = bench_identification.main(quick)
+    say(
+        f"- identification, the default experiment set (the 'identification' plan): "
+        f"{idf['experiments_on_the_instrument_s']:.1f} s on the instrument; on the simulator as fast as it computes "
+        f"{idf['experiments_on_the_simulator']['median_s']:.2f} s, the fit {idf['fit']['median_s']:.2f} s; "
+        f"afm identify --target tcp:// against the emulator at real time "
+        f"{idf['identify_over_tcp_real_time_wall_s']:.1f} s whole (connection, upload, experiments, fit)"
     )
     st = bench_studies.main(quick)
     say(

@@ -24,45 +24,17 @@ from afm.design.build import analyse
 from afm.design.document import controller_from_doc
 from afm.identification.experiments import PLAN, records_from_samples, run_on_simulator
 from afm.identification.records import IdentificationError
-from afm.model.actuator import default_actuator_path, load_actuator
+from afm.model.actuator import load_actuator
 from afm.model.plant import ModelSet, actuator_model
 from afm.protocols.plan import Excitation, ProtocolError, load_protocol, parse_protocol
 from afm.protocols.supervisor import Supervisor, sim_margins
 from afm.simulation.config import load_sim_config
 from afm.simulation.engine import Simulator
-from afm.simulation.hysteresis import hysteresis_for_gain
-from tests.targets.conftest import emulator
+from tests.targets.conftest import clean_env, emulator, service
 
-GAIN = 20e-9  # m/V: the stage's own static gain (bundled nominal: 12.4 nm/V)
-BOX = (18e-9, 26e-9)
-DELAY_S = 0.1e-3
-MODES = ((1.0, 0.03, 0.80), (2.5, 0.02, 0.14), (5.0, 0.012, 0.06))  # ratio, damping, participation
+from .own_stage import DELAY_S, MODES, own_stage, truth
 
-
-def own_stage(folder: Path) -> Path:
-    """The hidden stage's ``afm-actuator/1`` file: the simulated stage is its actuator 1, at 2.64 kHz."""
-    raw = json.loads(default_actuator_path().read_text())
-    for a in raw["actuators"]:
-        a["fundamental_hz"] *= 1.2
-    raw["modes"] = [{"frequency_ratio": r, "damping_ratio": z, "participation": p} for r, z, p in MODES]
-    raw["static_gain_m_per_v"] = {"min": BOX[0], "max": BOX[1], "count": 3}
-    raw["nominal"] = {"actuator": 1, "static_gain_m_per_v": GAIN, "delay_s": DELAY_S}
-    path = folder / "own-stage.json"
-    path.write_text(json.dumps(raw))
-    return path
-
-
-def truth(stage_file: Path) -> dict:
-    """What the simulated instrument does with that file: its fundamental, modes, gain range and delay."""
-    params = load_actuator(stage_file)
-    hc = load_sim_config().hysteresis
-    h = hysteresis_for_gain(GAIN, hc.slope_spread, *BOX, hc.n_operators, hc.max_threshold_v, hc.reference_excursion_m)
-    return {
-        "fundamental_hz": params.actuators[0].fundamental_hz,
-        "slopes": (h.slope_min, h.slope_max),
-        "delay_s": DELAY_S,
-        "params": params,
-    }
+EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "commissioning.py"
 
 
 def afm(*args: str, cwd: Path) -> subprocess.CompletedProcess:
@@ -90,13 +62,25 @@ def test_the_experiments_over_tcp_find_the_hidden_stage_and_a_design_on_it_meets
     with emulator(actuator=stage) as em:
         r = afm("identify", "--target", f"tcp://{em.address}", "--out", "identified.json",
                 "--records-dir", "records", cwd=tmp_path)  # fmt: skip
-    print(r.stdout)
-    assert r.returncode == 0, r.stdout + r.stderr
-    assert "experiments:" in r.stdout and sorted(p.name for p in (tmp_path / "records").iterdir()) == [
-        "dynamics.csv",
-        "hysteresis.csv",
-    ]
-    assert_identified(tmp_path / "identified.json", true)
+        print(r.stdout)
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert "experiments:" in r.stdout and sorted(p.name for p in (tmp_path / "records").iterdir()) == [
+            "dynamics.csv",
+            "hysteresis.csv",
+        ]
+        assert_identified(tmp_path / "identified.json", true)
+
+        # the README's walk-through: the service on that instrument, a design job on the identified model, land
+        with service(tmp_path / "data", f"tcp://{em.address}") as svc:
+            svc.wait_ready()
+            walk = subprocess.run(
+                [sys.executable, str(EXAMPLE), "identified.json", "--url", svc.url],
+                capture_output=True, text=True, timeout=900, cwd=tmp_path,
+                env={**clean_env(), "AFM_OPERATOR_TOKEN": svc.token},
+            )  # fmt: skip
+    print(walk.stdout)
+    assert walk.returncode == 0, walk.stdout + walk.stderr
+    assert "landed with" in walk.stdout and "retracted" in walk.stdout, walk.stdout
 
     r = afm("design", "--preset", "paper", "--actuator", "identified.json", "--out", "design.json", "--quiet",
             cwd=tmp_path)  # fmt: skip
@@ -225,3 +209,34 @@ def test_the_experiments_refuse_to_start_unless_the_tip_is_retracted(tmp_path):
         assert target.state().protocol == "protocol-iii"  # the landing goes on, untouched
     finally:
         target.stop()
+
+
+def test_a_mode_beyond_the_loops_band_is_refused_with_the_way_out_and_fewer_modes_identify(tmp_path):
+    """The bundled stage at the loop's 50 kHz: its third mode (31.5 kHz) lies beyond Nyquist, so it is not guessed."""
+    r = afm("identify", "--target", "sim", "--out", "identified.json", cwd=tmp_path)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert "mode 3 is not identifiable" in r.stderr and "at the top of the record's excited band" in r.stderr
+    assert "--modes 2" in r.stderr and not (tmp_path / "identified.json").exists()
+    r = afm("identify", "--target", "sim", "--modes", "2", "--out", "identified.json", cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    a = load_actuator(tmp_path / "identified.json")
+    bundled = load_actuator()
+    assert abs(a.actuators[0].fundamental_hz / bundled.actuators[2].fundamental_hz - 1) < 0.03  # the simulated stage 3
+    assert abs(a.modes[1].frequency_ratio / bundled.modes[1].frequency_ratio - 1) < 0.03
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--target", "hardware"], "--target: target must be 'sim' or 'tcp://HOST:PORT'"),
+        (["--target", "tcp://127.0.0.1:5020", "--sim", "s.json"], "--sim goes with --target sim"),
+        (["--target", "sim", "--stage", "a\nb"], "--stage must be a name of 1 to 64 printable characters"),
+        (["--target", "sim", "--records-dir", "file.txt"], "--records-dir file.txt exists and is not a folder"),
+        (["--target", "sim", "--from", "r.csv"], "not allowed with argument"),
+        ([], "one of the arguments --from --target is required"),
+    ],
+)
+def test_identify_refuses_bad_options_naming_them(args, message, tmp_path):
+    (tmp_path / "file.txt").write_text("")
+    r = afm("identify", *args, "--out", "identified.json", cwd=tmp_path)
+    assert r.returncode == 2 and message in r.stderr and "Traceback" not in r.stderr, r.stderr

@@ -32,6 +32,12 @@ def register(sub) -> None:
     p.add_argument(
         "--records-dir", type=Path, metavar="DIR", help="with --target: keep the experiments' records here (CSV)"
     )
+    p.add_argument(
+        "--stage",
+        default="stage 1",
+        help="with --target: the stage's name in the records (runs on several stages of one reference: one name each, "
+        "then afm identify --from all their records)",
+    )
     p.add_argument("--out", type=Path, required=True, help="write the identified actuator model (JSON) here")
     p.add_argument("--base", type=Path, help="actuator file the limits (amplifier, travel, encoder) come from")
     p.add_argument("--modes", type=int, default=3, help="modes to fit in each dynamics record (default 3)")
@@ -97,6 +103,10 @@ def _run_experiments(args) -> list:
 
     if args.sim is not None and args.target != "sim":
         raise AFMError("--sim goes with --target sim (a hardware target has its own instrument)")
+    if not args.stage.strip() or len(args.stage) > 64 or not args.stage.isprintable():
+        raise AFMError(f"--stage must be a name of 1 to 64 printable characters, got {args.stage!r}")
+    if args.records_dir is not None and args.records_dir.exists() and not args.records_dir.is_dir():
+        raise AFMError(f"--records-dir {args.records_dir} exists and is not a folder")
     try:
         spec = parse_target(args.target)
     except SettingsError as exc:
@@ -107,7 +117,7 @@ def _run_experiments(args) -> list:
     if spec.kind == "sim":
         from afm.simulation.config import load_sim_config
 
-        records, run_s = run_on_simulator(load_sim_config(args.sim), design, folder)
+        records, run_s = run_on_simulator(load_sim_config(args.sim), design, folder, args.stage)
     else:
         from afm.targets.remote import RemoteTarget
 
@@ -119,7 +129,7 @@ def _run_experiments(args) -> list:
                 if time.monotonic() > deadline:
                     raise AFMError(f"the target at {spec.address} did not come online in 30 s: {target.last_error}")
                 time.sleep(0.05)
-            records, run_s = run_on_target(target, folder)
+            records, run_s = run_on_target(target, folder, args.stage)
         finally:
             target.stop()
     print(f"experiments: {run_s:.1f} s on the instrument ({time.perf_counter() - t0:.1f} s here); records in {folder}")

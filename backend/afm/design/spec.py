@@ -9,6 +9,7 @@ from pathlib import Path
 from afm.documents import read_json, validate_document
 from afm.errors import SpecError
 from afm_shared.schemas import DesignSpec
+from afm_shared.schemas.actuator import ActuatorFile
 
 
 def preset_names() -> list[str]:
@@ -54,12 +55,25 @@ def on_actuator_file(spec: DesignSpec, path: str | Path) -> DesignSpec:
     from afm.model.actuator import load_actuator
 
     load_actuator(path)
+    return _designing_on(spec, actuator_file=str(path))
+
+
+def on_actuator_model(spec: DesignSpec, model: ActuatorFile) -> DesignSpec:
+    """``spec`` designing on ``model``, carried inline: what a client sends the service (it reads no file).
+
+    As :func:`on_actuator_file`: both controllers on the model's own nominal, the rest of the spec kept.
+    """
+    return _designing_on(spec, actuator_model=model.model_dump(mode="json"))
+
+
+def _designing_on(spec: DesignSpec, **model) -> DesignSpec:
+    # no nominal: the model's own (afm.design.build.resolve_model)
     return spec.model_copy(
         update={
-            "actuator_file": str(path),
+            "actuator_file": None,
             "actuator_name": None,
             "actuator_model": None,
-            # no nominal: the file's own (afm.design.build.resolve_model)
+            **model,
             "c1": spec.c1.model_copy(update={"nominal": None}),
             "c2": spec.c2.model_copy(update={"nominal": None}),
         }

@@ -38,6 +38,12 @@ from afm.model.actuator import ACTUATOR_FORMAT, ActuatorFile, parse_actuator
 
 #: a fitted mode ratio this far (relative) from the stages' median is another mode, or none: not used
 MODE_RATIO_TOLERANCE = 0.1
+#: a fitted resonance counts only if the record's excited band goes past it by this many of its half-power
+#: bandwidths (``zeta f`` each side): its peak seen on both flanks. At the band's edge the response beyond it (a mode
+#: there, or none) decides the fit: on the bundled stage at a 50 kHz loop rate (its third mode at 31.5 kHz, beyond
+#: Nyquist) the three-mode fit put one at 18.6 kHz, damping 0.079 (truth 0.010): the 18.8 kHz band's top lies 0.12
+#: of a half-power bandwidth above it; the real modes the identification tests fit near their bands' tops clear 2
+PEAK_FLANKS = 2.0
 
 
 @dataclass(frozen=True)
@@ -176,6 +182,14 @@ def _agreeing_modes(dyn: list[DynamicsFit], ratios: np.ndarray, notes: list[str]
                     f"({median[i]:.2f} x {d.fundamental_hz:.0f} Hz), beyond the record's excited band "
                     f"(up to {top:.0f} Hz): its fit is not used"
                 )
+            elif (m := d.modes[i]).frequency_hz * (1 + PEAK_FLANKS * m.damping_ratio) > top:
+                used[k, i] = False
+                notes.append(
+                    f"{d.stage} ({d.record}): mode {i + 1} fitted at {m.frequency_hz:.0f} Hz (damping "
+                    f"{m.damping_ratio:.3f}), at the top of the record's excited band (up to {top:.0f} Hz): its peak "
+                    "is not seen on both sides, and the response beyond the band (a mode there, or none) decides "
+                    "such a fit: not used"
+                )
             elif abs(ratios[k, i] / median[i] - 1) > MODE_RATIO_TOLERANCE:
                 used[k, i] = False
                 notes.append(
@@ -185,6 +199,7 @@ def _agreeing_modes(dyn: list[DynamicsFit], ratios: np.ndarray, notes: list[str]
     for i in np.flatnonzero(~used.any(axis=0)):
         raise IdentificationError(
             f"mode {i + 1} is not identifiable from these records: no fit agrees with the stages' median ratio "
-            f"{median[i]:.2f} inside its band (the notes: {'; '.join(notes)})"
+            f"{median[i]:.2f} inside its band (the notes: {'; '.join(notes)}); fit fewer modes (--modes "
+            f"{i}) or excite higher"
         )
     return used

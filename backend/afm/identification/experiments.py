@@ -104,10 +104,11 @@ def records_from_samples(
     return read_records(paths)
 
 
-def run_on_simulator(config, design, folder: Path) -> tuple[list[Record], float]:
+def run_on_simulator(config, design, folder: Path, stage: str = "stage 1") -> tuple[list[Record], float]:
     """Run the plan on a simulator (as fast as it computes) and cut its records; returns them and the run's time (s).
 
-    ``config`` is the simulated instrument (its hidden actuator is the truth), ``design`` the controllers.
+    ``config`` is the simulated instrument (its hidden actuator is the truth), ``design`` the controllers,
+    ``stage`` the name the records give the stage (runs on several stages of one reference are combined by it).
     """
     from afm.protocols.plan import load_protocol
     from afm.protocols.supervisor import Supervisor
@@ -119,11 +120,15 @@ def run_on_simulator(config, design, folder: Path) -> tuple[list[Record], float]
     if run.state != "done":
         raise IdentificationError(f"the identification plan did not complete: {run.message}")
     r = run.records
-    recs = records_from_samples(r[:, kn.C_T], r[:, kn.C_U], r[:, kn.C_Z], r[:, kn.C_PHASE], run.phase_names, folder)
+    recs = records_from_samples(
+        r[:, kn.C_T], r[:, kn.C_U], r[:, kn.C_Z], r[:, kn.C_PHASE], run.phase_names, folder, stage=stage
+    )
     return recs, float(r[-1, kn.C_T] - r[0, kn.C_T])
 
 
-def run_on_target(target, folder: Path, *, timeout_s: float = 120.0) -> tuple[list[Record], float]:
+def run_on_target(
+    target, folder: Path, stage: str = "stage 1", *, timeout_s: float = 120.0
+) -> tuple[list[Record], float]:
     """Run the plan on a live target (the simulated AFM or a board over ``afm-target/1``) and cut its records.
 
     The target must be online with the tip retracted (it refuses the plan
@@ -168,6 +173,12 @@ def run_on_target(target, folder: Path, *, timeout_s: float = 120.0) -> tuple[li
     names = st.phase_names
     data = data[data[:, col["phase"]] < len(names)]
     recs = records_from_samples(
-        data[:, col["t_s"]], data[:, col["u_v"]], data[:, col["z_m"]], data[:, col["phase"]], names, folder
+        data[:, col["t_s"]],
+        data[:, col["u_v"]],
+        data[:, col["z_m"]],
+        data[:, col["phase"]],
+        names,
+        folder,
+        stage=stage,
     )
     return recs, float(data[-1, col["t_s"]] - data[0, col["t_s"]])

@@ -342,7 +342,10 @@ def load_protocol(name_or_path: str | Path) -> Protocol:
     else:
         p = Path(s)
         if not p.suffix == ".json" and not p.exists():
-            raise ProtocolError(f"unknown protocol {s!r}; bundled: {', '.join(sorted(bundled))}, or a .json file")
+            raise ProtocolError(
+                f"unknown protocol {s!r}; presets: {', '.join(preset_protocols())}, experiments: "
+                f"{', '.join(experiment_plans())}, or a .json file"
+            )
     return parse_protocol(read_json(p, "protocol file", ProtocolError), str(p))
 
 

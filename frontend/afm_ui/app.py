@@ -35,6 +35,7 @@ from afm_shared.schemas import EventMsg, StateMsg, TelemetryFrame, TelemetryHell
 from .backend_client import BackendClient, BackendError, Session, stream_telemetry
 from .commands import Commands
 from .http_guard import Guard, LoginLinks, default_allowed_hosts, guarded_serve, handshake_request
+from .panels.commissioning import CommissioningPanel, add_commissioning_panel
 from .panels.controls import ControlsPanel, add_controls_panel, add_retract_button
 from .panels.designs import DesignsPanel, add_designs_panel
 from .panels.live_plots import LivePlots, add_live_plots
@@ -80,6 +81,7 @@ class TabPanels:
     plots: LivePlots
     sweeps: SweepsPanel
     designs: DesignsPanel
+    commissioning: CommissioningPanel
     scene: SceneToggle
 
 
@@ -93,7 +95,7 @@ def build_tab(tab: Tab) -> TabPanels:
 
     Left, the control panel: status and Retract on top, then Live (controls,
     and the switch that shows the 3D view of the probe between the two
-    columns) / Sweeps / Designs. Right, the charts column: position,
+    columns) / Sweeps / Designs / Commissioning. Right, the charts column: position,
     Delta-f, voltage and Delta-f(z), one below the other. viser stacks its
     notifications at the top left, right of a left-docked column: over the
     scene or the charts, never over a control an operator must reach.
@@ -118,7 +120,9 @@ def build_tab(tab: Tab) -> TabPanels:
         sweeps = add_sweeps_panel(tab, curve)
     with tabs.add_tab("Designs", viser.Icon.CPU):
         designs = add_designs_panel(tab)
-    return TabPanels(tab, status, login, controls, plots, sweeps, designs, scene)
+    with tabs.add_tab("Commissioning", viser.Icon.MICROSCOPE):
+        commissioning = add_commissioning_panel(tab, designs)
+    return TabPanels(tab, status, login, controls, plots, sweeps, designs, commissioning, scene)
 
 
 class OperatorUI:
@@ -180,6 +184,7 @@ class OperatorUI:
         log.info("tab %s opened (%d open)", panels.tab.name, len(self.tabs))
         self._refresh_tab(panels, self.model.live_view(self.config.plot_points), full=True)
         self._lists_due.set()
+        panels.tab.background("Identification", panels.commissioning.show_initial)
 
     def _drop_tab(self, client_id: int) -> None:
         panels = self.tabs.pop(client_id, None)
@@ -212,6 +217,9 @@ class OperatorUI:
                 )
             if msg.kind in ("sweep_started", "sweep_done", "design_loaded", "job_progress", "storage_fault"):
                 self._lists_due.set()
+            if msg.kind in ("identification", "identification_done", "identification_failed"):
+                for panels in self.tabs.values():  # every tab shows the run, whoever started it
+                    panels.tab.background("Identification", panels.commissioning.show_initial)
             if msg.kind == "sweep_done":  # the backend commits the sweep's last block just after
                 sweep_id = msg.detail.get("sweep_id")
                 if isinstance(sweep_id, str):
@@ -241,6 +249,7 @@ class OperatorUI:
             panels.controls.refresh()
             panels.sweeps.refresh()
             panels.designs.refresh()
+            panels.commissioning.refresh()
 
     async def render(self) -> None:
         """Push plots and the scene at ``render_hz``; text and enabled states at ``readout_hz`` (readable digits)."""

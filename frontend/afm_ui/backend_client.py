@@ -30,6 +30,8 @@ from afm_shared.schemas import (
     DesignSummary,
     EventMsg,
     HealthResponse,
+    IdentificationRequest,
+    IdentificationStatus,
     JobResponse,
     LeaseInfo,
     LoopState,
@@ -189,6 +191,9 @@ class BackendClient:
     async def job(self, job_id: str) -> JobResponse:
         return JobResponse.model_validate_json((await self._request("GET", f"/api/jobs/{job_id}")).content)
 
+    async def identification(self) -> IdentificationStatus:
+        return IdentificationStatus.model_validate_json((await self._request("GET", "/api/identification")).content)
+
     # --- logging in ---
     async def verify_token(self, session: Session, token: str) -> None:
         """Raise :class:`BackendError` (status 401) unless the backend accepts ``token``.
@@ -243,6 +248,10 @@ class BackendClient:
     async def start_sweep(self, session: Session, request: SweepRequest) -> str:
         r = await self._control("POST", "/api/sweeps", session, body=request.model_dump(mode="json"))
         return str(r.json()["sweep_id"])
+
+    async def start_identification(self, session: Session, request: IdentificationRequest) -> IdentificationStatus:
+        r = await self._control("POST", "/api/identification", session, body=request.model_dump(mode="json"))
+        return IdentificationStatus.model_validate_json(r.content)
 
     async def submit_design(self, session: Session, *, preset: str | None = None, spec: dict | None = None) -> str:
         body = {"preset": preset} if preset is not None else {"spec": spec}

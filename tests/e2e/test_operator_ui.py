@@ -265,3 +265,27 @@ def _small(spec: dict) -> dict:
     small["hinf"]["enabled"] = False
     small["analysis_steps"] = 400
     return small
+
+
+def test_commissioning_identifies_the_stage_and_designs_on_it(safe_stack: Stack, browser):
+    ui = OperatorPage.open(browser, safe_stack.ui_url, token=safe_stack.token)
+    ui.take_control()
+    ui.show("Commissioning")
+    expect(ui.button("Design on the identified model")).to_be_disabled()  # nothing identified yet
+    # the simulated stage's third mode lies beyond what the loop excites: two modes are what it can identify
+    ui.type_number("Modes to fit", 2)
+    expect(ui.hook("identify-request")).to_have_attribute("data-modes", "2", timeout=15_000)
+    ui.click("Run the experiments")
+    status = ui.hook("identification")
+    expect(status).to_have_attribute("data-state", "done", timeout=120_000)
+    expect(status).to_contain_text("stage 1: fundamental")
+    expect(status).to_contain_text("static gain")
+    ui.expect_mode("retracted")
+    ui.click("Design on the identified model")
+    ui.show("Designs")
+    job = ui.hook("job")
+    expect(job).to_have_attribute("data-state", "done", timeout=300_000)
+    summary = ui.hook("design-summary")
+    expect(summary).not_to_have_attribute("data-id", "paper-default", timeout=30_000)
+    # one identified stage: 6 gains x 5 delays of its box, not the bundled 90 models
+    expect(summary).to_contain_text("30/30")

@@ -102,6 +102,8 @@ OPERATIONS = {
     "POST /api/loop/selector": True,
     "POST /api/loop/force-setpoint": True,
     "POST /api/loop/design": True,
+    "GET /api/identification": False,
+    "POST /api/identification": True,
     "POST /api/sweeps": True,
     "GET /api/sweeps": False,
     "GET /api/sweeps/{sweep_id}.csv": True,

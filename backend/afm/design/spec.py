@@ -55,7 +55,7 @@ def on_actuator_file(spec: DesignSpec, path: str | Path) -> DesignSpec:
     from afm.model.actuator import load_actuator
 
     load_actuator(path)
-    return _designing_on(spec, actuator_file=str(path))
+    return spec.designing_on(actuator_file=str(path))
 
 
 def on_actuator_model(spec: DesignSpec, model: ActuatorFile) -> DesignSpec:
@@ -63,21 +63,7 @@ def on_actuator_model(spec: DesignSpec, model: ActuatorFile) -> DesignSpec:
 
     As :func:`on_actuator_file`: both controllers on the model's own nominal, the rest of the spec kept.
     """
-    return _designing_on(spec, actuator_model=model.model_dump(mode="json"))
-
-
-def _designing_on(spec: DesignSpec, **model) -> DesignSpec:
-    # no nominal: the model's own (afm.design.build.resolve_model)
-    return spec.model_copy(
-        update={
-            "actuator_file": None,
-            "actuator_name": None,
-            "actuator_model": None,
-            **model,
-            "c1": spec.c1.model_copy(update={"nominal": None}),
-            "c2": spec.c2.model_copy(update={"nominal": None}),
-        }
-    )
+    return spec.designing_on(actuator_model=model.model_dump(mode="json"))
 
 
 def parse_spec(raw: object, source: str = "spec") -> DesignSpec:

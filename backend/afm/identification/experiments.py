@@ -126,29 +126,45 @@ def run_on_simulator(config, design, folder: Path, stage: str = "stage 1") -> tu
     return recs, float(r[-1, kn.C_T] - r[0, kn.C_T])
 
 
-def run_on_target(
-    target, folder: Path, stage: str = "stage 1", *, timeout_s: float = 120.0
-) -> tuple[list[Record], float]:
-    """Run the plan on a live target (the simulated AFM or a board over ``afm-target/1``) and cut its records.
+def start_on_target(target) -> tuple[int, float]:
+    """Start the plan on a live target (online, tip retracted).
 
-    The target must be online with the tip retracted (it refuses the plan
-    otherwise). Every sample of the run is read from its telemetry ring as
-    the run goes; returns the records and the run's time on the instrument (s).
+    Returns the telemetry cursor to read its samples from and the loop time
+    it started at: samples before it (from the cursor on) belong to what ran
+    before, whose phase codes name other phases.
 
     Raises
     ------
     IdentificationError
-        The target refused, faulted, lost samples, or did not finish within ``timeout_s``.
+        The target refused (the tip not retracted, offline): the message says why.
     """
     from afm.targets.base import CommandRefused, TargetOffline
-    from afm_shared.schemas.loop import TELEMETRY_COLUMNS
 
-    ring = target.telemetry
-    cursor = ring.head
+    cursor = target.telemetry.head
     try:
         target.land(PLAN)
     except (CommandRefused, TargetOffline) as exc:
         raise IdentificationError(f"the target did not start the experiments: {exc}") from None
+    return cursor, target.state().time_s  # the state as the command left it: the plan's first instant
+
+
+def collect_from_target(
+    target, started: tuple[int, float], folder: Path, stage: str = "stage 1", *, timeout_s: float = 120.0
+) -> tuple[list[Record], float]:
+    """Read every sample of a started run from the target's telemetry ring until the plan ends; cut its records.
+
+    Returns the records and the run's time on the instrument (s).
+
+    Raises
+    ------
+    IdentificationError
+        The run faulted or was retracted before it completed, samples were lost, or it did not finish
+        within ``timeout_s`` (then the tip is retracted).
+    """
+    from afm_shared.schemas.loop import TELEMETRY_COLUMNS
+
+    ring = target.telemetry
+    cursor, t_start = started
     blocks, lost = [], 0
     deadline = time.monotonic() + timeout_s
     while True:
@@ -171,7 +187,7 @@ def run_on_target(
         raise IdentificationError(f"{lost} samples of the run were lost before they were read: run it again")
     col = {c: i for i, c in enumerate(TELEMETRY_COLUMNS)}
     names = st.phase_names
-    data = data[data[:, col["phase"]] < len(names)]
+    data = data[(data[:, col["t_s"]] >= t_start) & (data[:, col["phase"]] < len(names))]
     recs = records_from_samples(
         data[:, col["t_s"]],
         data[:, col["u_v"]],
@@ -182,3 +198,14 @@ def run_on_target(
         stage=stage,
     )
     return recs, float(data[-1, col["t_s"]] - data[0, col["t_s"]])
+
+
+def run_on_target(
+    target, folder: Path, stage: str = "stage 1", *, timeout_s: float = 120.0
+) -> tuple[list[Record], float]:
+    """Run the plan on a live target (the simulated AFM or a board over ``afm-target/1``) and cut its records.
+
+    :func:`start_on_target`, then :func:`collect_from_target`: every sample of
+    the run read from the target's telemetry ring as it goes.
+    """
+    return collect_from_target(target, start_on_target(target), folder, stage, timeout_s=timeout_s)

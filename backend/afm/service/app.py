@@ -35,9 +35,10 @@ from afm.design import default_design_path, parse_design
 from afm.errors import AFMError
 from afm.service import methods
 from afm.service.boundary import RequestBoundary
+from afm.service.identification import IdentificationRunner
 from afm.service.jobs import JobRunner
 from afm.service.live import EventHub, Writer, storage_reason
-from afm.service.routers import designs, events, health, jobs, lease, loop, sweeps, telemetry
+from afm.service.routers import designs, events, health, identification, jobs, lease, loop, sweeps, telemetry
 from afm.service.routers.loop import LOOP_DESIGN_KEY
 from afm.service.security import Lease, install_log_scrubber, prepare_data_folder, resolve_operator_token
 from afm.service.settings import Settings
@@ -131,6 +132,11 @@ def create_app(settings: Settings, target: object | None = None, *, live_loop: b
     app.state.operator_token = token
     app.state.token_source = token_source
     app.state.target = target
+    app.state.identification = (
+        IdentificationRunner(target, settings.data_dir / "identification", lambda ev: hub.publish(ev, origin="loop"))
+        if target is not None
+        else None
+    )
     app.state.events = hub
     app.state.writer = writer
     app.state.safety = safety
@@ -141,7 +147,7 @@ def create_app(settings: Settings, target: object | None = None, *, live_loop: b
     app.add_exception_handler(AFMError, _domain_error)
     app.add_exception_handler(sqlite3.Error, _storage_error)
     methods.install(app)  # a 405 lists every method of its path in Allow
-    for module in (health, lease, designs, jobs, loop, sweeps, events, telemetry):
+    for module in (health, lease, designs, jobs, loop, identification, sweeps, events, telemetry):
         app.include_router(module.router)
     app.add_middleware(
         RequestBoundary,

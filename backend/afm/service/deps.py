@@ -178,6 +178,11 @@ async def get_target(request: Request):
     return target
 
 
+async def get_identification(request: Request, target: Annotated[object, Depends(get_target)]):
+    """The identification runner of the live loop (503 like the target when there is none or it is offline)."""
+    return request.app.state.identification
+
+
 StoreDep = Annotated[Store, Depends(get_store)]
 TargetDep = Annotated[object, Depends(get_target)]
 JobsDep = Annotated[JobRunner, Depends(get_jobs)]
@@ -186,4 +191,5 @@ LeaseIdDep = Annotated[str | None, Depends(lease_id)]
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 OperatorDep = Annotated[Operator, Depends(require_operator)]
 AuditDep = Annotated[Audit, Depends(get_audit)]
+IdentificationDep = Annotated[object, Depends(get_identification)]
 ClientDep = Annotated[str, Depends(client_name)]

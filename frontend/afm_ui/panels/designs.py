@@ -70,7 +70,7 @@ class DesignsPanel:
         self._shown: str | None = None
         self._following: str | None = None  # the job this tab follows
 
-        self._preset.on_click(lambda _: tab.control("Synthesise", lambda: self._start_job(preset="paper")))
+        self._preset.on_click(lambda _: tab.control("Synthesise", lambda: self.start_job(preset="paper")))
         self._submit_spec.on_click(lambda _: self._submit_edited())
         self._edit.on_click(lambda _: tab.background("Edit spec", self._fill_spec))
         self._load_button.on_click(lambda _: self._load_selected())
@@ -93,9 +93,10 @@ class DesignsPanel:
             self._tab.error(f"Synthesise: {problem}.")
             return
         spec = json.loads(text)
-        self._tab.control("Synthesise", lambda: self._start_job(spec=spec))
+        self._tab.control("Synthesise", lambda: self.start_job(spec=spec))
 
-    async def _start_job(self, *, preset: str | None = None, spec: dict | None = None) -> None:
+    async def start_job(self, *, preset: str | None = None, spec: dict | None = None) -> None:
+        """Submit a design job and follow it here (the Commissioning tab submits its design on the identified stage)."""
         job_id = await self._tab.backend.submit_design(self._tab.session, preset=preset, spec=spec)
         self._following = job_id
         self._tab.background("Design job", lambda: self._follow(job_id))

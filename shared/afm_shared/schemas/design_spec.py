@@ -359,3 +359,23 @@ class DesignSpec(_Strict):
         if len(given) > 1:
             raise ValueError(f"give at most one of actuator_file, actuator_name and actuator_model, got {given}")
         return self
+
+    def designing_on(self, *, actuator_file: str | None = None, actuator_model: dict | None = None) -> DesignSpec:
+        """This spec on another actuator model (a file, or inline), both controllers on that model's own nominal.
+
+        The way from an identified stage to its controllers: the specifications,
+        searches and compensators kept, the model replaced, no ``nominal`` (the
+        model's own: the paper's choice of the stiffest stage, the softest gain,
+        the longest delay of its box).
+        """
+        if (actuator_file is None) == (actuator_model is None):
+            raise ValueError("give exactly one of actuator_file and actuator_model")
+        return self.model_copy(
+            update={
+                "actuator_file": actuator_file,
+                "actuator_name": None,
+                "actuator_model": actuator_model,
+                "c1": self.c1.model_copy(update={"nominal": None}),
+                "c2": self.c2.model_copy(update={"nominal": None}),
+            }
+        )

@@ -274,3 +274,30 @@ class ValidationErrorResponse(_Msg):
 
     detail: list[ValidationProblem]
     message: str = Field(description="all problems on one line, each prefixed by its dotted location")
+
+
+IdentificationStateName = Literal["idle", "running", "done", "failed"]
+
+
+class IdentificationRequest(_Msg):
+    """``POST /api/identification``: run the identification experiments on the instrument and fit their records."""
+
+    stage: str = Field(
+        default="stage 1", min_length=1, max_length=64, pattern=r"^[ -~]+$", description="the stage's name in the model"
+    )
+    modes: int = Field(default=3, ge=1, le=10, description="modes to fit")
+
+
+class IdentificationStatus(_Msg):
+    """The service's identification run: what runs, and once done the identified model with its evidence."""
+
+    state: IdentificationStateName
+    run_id: str | None = None
+    stage: str | None = None
+    message: str = ""
+    started_at: float | None = Field(default=None, description="unix time")
+    finished_at: float | None = Field(default=None, description="unix time")
+    instrument_s: float | None = Field(default=None, description="the experiments' time on the instrument")
+    actuator: dict | None = Field(default=None, description="the identified afm-actuator/1 model (state done)")
+    summary: list[str] = Field(default=[], description="the fit in a few lines: stage, modes, gain range, delay")
+    notes: list[str] = Field(default=[], description="what the fit left out and why")

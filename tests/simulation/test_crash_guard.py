@@ -295,3 +295,37 @@ def test_zeroing_delta_f_does_not_look_like_a_force_to_the_guard(paper_design, s
         worst = max(worst, abs(sim.delta_f_estimate_hz))
     assert worst < 0.2 and sim.trip is None
     assert math.isfinite(sim.delta_f_estimate_hz)
+
+
+def test_a_drifted_delta_f_with_the_tip_retracted_trips_once_and_the_rules_stay_tripped(paper_design, tmp_path):
+    """The PLL's drift reaches the guard while the tip rests retracted: one trip and one message, not a trip loop.
+
+    Re-armed after each retract, the rules met the same reading at once (nothing had moved toward the sample):
+    a live loop left retracted for 20 minutes of the bundled probe's drift retracted every 60 ms for ever
+    (9276 trips in a 25-minute e2e run, the loop never back to retracted nor to fault).
+    """
+    from afm.protocols.supervisor import Supervisor, sim_margins
+    from afm.simulation.config import load_sim_config
+    from afm.simulation.probe import default_probe_path
+
+    raw = json.loads(default_probe_path().read_text())
+    raw["drift_hz_per_s"] = -0.05  # a drift toward negative readings, 25 times the bundled 2 mHz/s: seconds, not 20 min
+    probe = tmp_path / "drifting.json"
+    probe.write_text(json.dumps(raw))
+    cfg = load_sim_config()
+    cfg = cfg.model_copy(update={"probe": cfg.probe.model_copy(update={"file": str(probe)})})
+    sim = Simulator(paper_design, config=cfg)
+    sup = Supervisor(sim, load_protocol("protocol-ii"))
+    sup.retract("test")  # the live loop's resting state: retracted, controller 1 at 0, the rules armed
+    for _ in range(60):
+        sup.step(int(1.0 / sim.dt))  # one minute
+    trips = [e for e in sup.events if e["kind"] == "limit_hit" and "retracted within one sample" in e["message"]]
+    assert len(trips) == 1, [e["message"] for e in trips]  # the drift did reach the guard, once
+    assert sup.state == "fault" and "the rules stay tripped" in sup.message, sup.message
+    assert sup.current.name == "retracted" and sim.fine_retracted and sim.delta_f_hz < -0.5
+    assert not sim_margins(sim)["touched"]
+    # a plan starts armed again (it zeroes Delta-f far from the sample first)
+    again = Supervisor(sim, load_protocol("protocol-ii"))
+    again.start()
+    again.step(100)
+    assert not sim.retracting and abs(sim.delta_f_hz) < 0.1 and again.state == "running", (sim.delta_f_hz, again.state)

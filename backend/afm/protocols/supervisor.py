@@ -174,6 +174,9 @@ class Supervisor:
         self._t_start = 0.0
         self._n_switches = len(sim.switches)  # report only the switches of this run
         self._awaiting_operator = False  # stop_before_force: the script reached a force phase
+        # a trip while the tip was held retracted at 0: re-armed, the rules would trip again at once on the same
+        # reading (a drifted PLL), every settling time, for ever; they stay tripped until a plan starts
+        self._tripped_at_rest = False
 
     # --- events -------------------------------------------------------------------
     #: events that say how close the tip came: they carry the margin to touching
@@ -537,6 +540,8 @@ class Supervisor:
             what = f"Delta-f {s.delta_f_hz:.3f} Hz crossed the crash limit {s.crash_df:.2f} Hz"
             short = f"crash limit crossed (Delta-f {s.delta_f_hz:.3f} Hz)"
         self.emit("limit_hit", f"{what}: retracted within one sample", trip=s.trip, delta_f_hz=s.delta_f_hz, z_m=s.z_m)
+        if self.current is not None and self.current.name == "retracted":
+            self._tripped_at_rest = True
         self.state = "fault"
         self.message = f"{short}; tip retracted"
         self._enter_retract()
@@ -570,13 +575,24 @@ class Supervisor:
         if cur.name == "safety-retract":
             self.sim.hold_retracted()  # controller 1 at rest where the retract left the stage
             self.sim.set_exits([])
-            self.sim.clear_retract()
+            if not self._tripped_at_rest:
+                self.sim.clear_retract()
             self.current = self.phases["retracted"]
             self.sim.set_phase_code(self.phase_names.index("retracted"))
             self._report_switches()
             if self.state != "fault":
                 self.state = "retracted"
             self.emit("retract", "tip retracted; controller 1 holds the fine stage at 0")
+            if self._tripped_at_rest:
+                s = self.sim
+                self.message = (
+                    f"the safety rules tripped with the tip held retracted at 0 (Delta-f {s.delta_f_hz:.3f} Hz, "
+                    f"estimated true {s.delta_f_estimate_hz:.3f} Hz): nothing moved toward the sample, so the PLL "
+                    "has drifted since Delta-f was last zeroed, or the sample came within reach; the rules stay "
+                    "tripped (the tip held at 0) until a plan starts, which zeroes Delta-f far from the sample first; "
+                    "withdraw the coarse stage if the sample came closer"
+                )
+                self.emit("limit_hit", self.message)
             return
         rule = cur.exits[i]
         if rule.event == "contact_detected":

@@ -526,6 +526,47 @@ class Simulator:
         """What made the loop's last safety trip: ``travel``, ``crash``, ``abort`` or ``saturation``."""
         return TRIPS.get(int(self.ist[kn.TRIP]))
 
+    def trip_report(self) -> tuple[str, str]:
+        """The last safety trip in words: what the loop saw (for the event) and a short form (for the state)."""
+        s = self
+        if s.trip == "travel":
+            what = f"z = {s.z_m * 1e9:.0f} nm went past the fine travel {s.fine_travel * 1e9:.0f} nm"
+            short = f"travel limit exceeded (z {s.z_m * 1e9:.0f} nm)"
+        elif s.trip == "abort":
+            what = f"|Delta-f| = {abs(s.delta_f_hz):.3f} Hz reached the global abort {s.abort_df:.2f} Hz"
+            short = f"global abort (Delta-f {s.delta_f_hz:.3f} Hz)"
+        elif s.trip == "amplifier":
+            what = (
+                f"the amplifier gives {s.u_v:.1f} V, more than {s.supervision.amplifier_tolerance_v:g} V away from "
+                f"what the loop asks for {s.supervision.amplifier_s * 1e3:g} ms (an amplifier fault)"
+            )
+            short = f"amplifier fault (u {s.u_v:.1f} V)"
+        elif s.trip == "repulsion":
+            what = (
+                f"Delta-f {s.delta_f_hz:.3f} Hz (estimated true {s.delta_f_estimate_hz:.3f} Hz) is repulsive (at or "
+                f"above {s.supervision.repulsion_hz:g} Hz) after the probe felt the sample: the tip touches it"
+            )
+            short = f"repulsion (Delta-f {s.delta_f_hz:.3f} Hz)"
+        elif s.trip == "guard":
+            g = s.guard
+            what = (
+                f"the true Delta-f estimated behind the PLL lag, {s.delta_f_estimate_hz:.3f} Hz (measured "
+                f"{s.delta_f_hz:.3f} Hz), reached the crash guard {g.guard_hz:.3f} Hz, "
+                f"{g.guard_gap_m * 1e9:.1f} nm from "
+                f"the sample on the probe's curve ({g.touch_gap_m * 1e9:.1f} nm: touching)"
+            )
+            short = f"crash guard (estimated true Delta-f {s.delta_f_estimate_hz:.3f} Hz)"
+        elif s.trip == "saturation":
+            what = (
+                f"the amplifier was at its limit, below what the loop asks, for "
+                f"{s.supervision.saturation_s * 1e3:.0f} ms (u = {s.u_v:.1f} V): the stage cannot follow"
+            )
+            short = f"actuator saturated (u {s.u_v:.1f} V)"
+        else:
+            what = f"Delta-f {s.delta_f_hz:.3f} Hz crossed the crash limit {s.crash_df:.2f} Hz"
+            short = f"crash limit crossed (Delta-f {s.delta_f_hz:.3f} Hz)"
+        return what, short
+
     @property
     def sensor_fault(self) -> SensorFault | None:
         """The sensor fault in progress (the loop withdraws open loop), or None."""

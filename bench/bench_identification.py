@@ -9,6 +9,9 @@ Three figures for the bundled ``identification`` plan (README, Benchmarks):
 - the whole ``afm identify --target tcp://`` against ``afm target-emulator``
   at real time (``--sim-speed 1``): connection, upload, experiments, fit.
 
+The instrument is the bundled stage: two modes are fitted (its third lies
+beyond what the 50 kHz loop excites).
+
 Usage: ``python bench/bench_identification.py [--quick]``.
 """
 
@@ -36,7 +39,7 @@ def _emulator_run(folder: Path) -> dict:
         t0 = time.perf_counter()
         r = subprocess.run(
             [sys.executable, "-m", "afm.cli", "identify", "--target", f"tcp://127.0.0.1:{port}",
-             "--out", str(folder / "tcp.json")],
+             "--modes", "2", "--out", str(folder / "tcp.json")],
             capture_output=True, text=True, timeout=300,
         )  # fmt: skip
         wall = time.perf_counter() - t0
@@ -64,7 +67,8 @@ def main(quick: bool = False) -> dict:
         holder["records"], holder["instrument_s"] = run_on_simulator(config, design, folder)
 
     sim = timed(experiments, 1 if quick else 3)
-    fit = timed(lambda: identify(holder["records"], base), 1 if quick else 3)
+    # two modes: the bundled stage's third (31.5 kHz) lies beyond the 50 kHz loop's band (docs/identification.md)
+    fit = timed(lambda: identify(holder["records"], base, n_modes=2), 1 if quick else 3)
     tcp = _emulator_run(folder)
     results = {
         "experiments_on_the_instrument_s": holder["instrument_s"],

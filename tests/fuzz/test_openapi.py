@@ -279,7 +279,7 @@ def test_schemathesis_run_with_every_check_passes(tmp_path):
     summary = run.stdout[run.stdout.rfind("SUMMARY") :]
     print(summary)
     assert run.returncode == 0, run.stdout[-6000:]
-    assert "Tested: 21" in summary and " passed" in summary and "failed" not in summary
+    assert f"Tested: {len(OPERATIONS)}" in summary and " passed" in summary and "failed" not in summary
 
 
 def test_the_loop_runs_on_after_the_fuzzing(service):

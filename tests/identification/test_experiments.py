@@ -32,7 +32,7 @@ from afm.simulation.config import load_sim_config
 from afm.simulation.engine import Simulator
 from tests.targets.conftest import clean_env, emulator, service
 
-from .own_stage import DELAY_S, MODES, own_stage, truth
+from .own_stage import own_stage, truth
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "commissioning.py"
 
@@ -51,14 +51,17 @@ def assert_identified(identified_file: Path, true: dict) -> None:
     g = a.static_gain_m_per_v
     assert abs(g.min / lo - 1) < 0.05 and abs(g.max / hi - 1) < 0.05, (g, lo, hi)
     assert a.delay_s.min - 20e-6 <= true["delay_s"] <= a.delay_s.max + 20e-6, a.delay_s
-    for m, (ratio, zeta, _) in zip(a.modes, MODES, strict=True):
+    for m, (ratio, zeta, _) in zip(a.modes, true["modes"], strict=True):
         assert abs(m.frequency_ratio / ratio - 1) < 0.03 and abs(m.damping_ratio / zeta - 1) < 0.30, (m, ratio, zeta)
 
 
 @pytest.mark.slow
-def test_the_experiments_over_tcp_find_the_hidden_stage_and_a_design_on_it_meets_the_specs_on_the_truth(tmp_path):
-    stage = own_stage(tmp_path)
-    true = truth(stage)
+@pytest.mark.parametrize("which", ["A", "B"])
+def test_the_experiments_over_tcp_find_the_hidden_stage_and_a_design_on_it_meets_the_specs_on_the_truth(
+    tmp_path, which
+):
+    stage = own_stage(tmp_path, which)
+    true = truth(stage, which)
     with emulator(actuator=stage) as em:
         r = afm("identify", "--target", f"tcp://{em.address}", "--out", "identified.json",
                 "--records-dir", "records", cwd=tmp_path)  # fmt: skip
@@ -69,18 +72,12 @@ def test_the_experiments_over_tcp_find_the_hidden_stage_and_a_design_on_it_meets
             "hysteresis.csv",
         ]
         assert_identified(tmp_path / "identified.json", true)
-
-        # the README's walk-through: the service on that instrument, a design job on the identified model, land
-        with service(tmp_path / "data", f"tcp://{em.address}") as svc:
-            svc.wait_ready()
-            walk = subprocess.run(
-                [sys.executable, str(EXAMPLE), "identified.json", "--url", svc.url],
-                capture_output=True, text=True, timeout=900, cwd=tmp_path,
-                env={**clean_env(), "AFM_OPERATOR_TOKEN": svc.token},
-            )  # fmt: skip
-    print(walk.stdout)
-    assert walk.returncode == 0, walk.stdout + walk.stderr
-    assert "landed with" in walk.stdout and "retracted" in walk.stdout, walk.stdout
+        # the README's walk-through on stage A: the service on that instrument, a design job on the model, land
+        walk = _walk_through(tmp_path, em) if which == "A" else None
+    if walk is not None:
+        print(walk.stdout)
+        assert walk.returncode == 0, walk.stdout + walk.stderr
+        assert "landed with" in walk.stdout and "retracted" in walk.stdout, walk.stdout
 
     r = afm("design", "--preset", "paper", "--actuator", "identified.json", "--out", "design.json", "--quiet",
             cwd=tmp_path)  # fmt: skip
@@ -89,7 +86,7 @@ def test_the_experiments_over_tcp_find_the_hidden_stage_and_a_design_on_it_meets
     spec = load_preset("paper")
     # the true stage at five gains of its true range, at its true delay: what the design never saw
     models = ModelSet.of(
-        [actuator_model(true["params"], true["fundamental_hz"], k, DELAY_S, actuator=1)
+        [actuator_model(true["params"], true["fundamental_hz"], k, true["delay_s"], actuator=1)
          for k in np.linspace(*true["slopes"], 5)]
     )  # fmt: skip
     for name in ("c1", "c2"):
@@ -101,13 +98,25 @@ def test_the_experiments_over_tcp_find_the_hidden_stage_and_a_design_on_it_meets
         assert not failing, f"{name} misses the paper's specs on the true stage: {failing}"
 
 
-def test_the_experiments_on_the_simulator_find_its_hidden_stage(tmp_path):
-    stage = own_stage(tmp_path)
+def _walk_through(tmp_path: Path, em) -> subprocess.CompletedProcess:
+    """``examples/commissioning.py`` against ``afm serve`` on the emulator: design job, load, land, retract."""
+    with service(tmp_path / "data", f"tcp://{em.address}") as svc:
+        svc.wait_ready()
+        return subprocess.run(
+            [sys.executable, str(EXAMPLE), "identified.json", "--url", svc.url],
+            capture_output=True, text=True, timeout=900, cwd=tmp_path,
+            env={**clean_env(), "AFM_OPERATOR_TOKEN": svc.token},
+        )  # fmt: skip
+
+
+@pytest.mark.parametrize("which", ["A", "B"])
+def test_the_experiments_on_the_simulator_find_its_hidden_stage(tmp_path, which):
+    stage = own_stage(tmp_path, which)
     sim = tmp_path / "sim.json"
     sim.write_text(json.dumps({"format": "afm-sim/1", "actuator_file": str(stage)}))
     r = afm("identify", "--target", "sim", "--sim", str(sim), "--out", "identified.json", cwd=tmp_path)
     assert r.returncode == 0, r.stdout + r.stderr
-    assert_identified(tmp_path / "identified.json", truth(stage))
+    assert_identified(tmp_path / "identified.json", truth(stage, which))
 
 
 def test_a_sample_within_the_range_stops_the_experiments_before_any_excitation_and_nothing_is_fitted(tmp_path):

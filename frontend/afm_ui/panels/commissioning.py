@@ -28,11 +28,13 @@ POLL_S = 0.3
 BUNDLED_DESIGN_ID = "paper-default"
 
 
-def status_html(st: IdentificationStatus) -> str:
-    """The run in a few lines; ``data-state`` for the tests."""
+def status_html(st: IdentificationStatus, phase: str | None = None) -> str:
+    """The run in a few lines (while it runs, the plan's phase: its progress); ``data-state`` for the tests."""
     lines = [f"Identification: <b>{html.escape(st.state)}</b>"]
     if st.message:
         lines.append(html.escape(st.message))
+    if st.state == "running" and phase:
+        lines.append(f"phase {html.escape(phase)} (clearance, dynamics, hysteresis-1 .. 7, withdraw)")
     if st.instrument_s is not None:
         lines.append(f"{st.instrument_s:.1f} s on the instrument")
     lines += [html.escape(s) for s in st.summary]
@@ -118,6 +120,8 @@ class CommissioningPanel:
         await self._designs.start_job(spec=spec.model_dump(mode="json"))
 
     def refresh(self) -> None:
+        if self._last is not None and self._last.state == "running" and self._tab.model.state is not None:
+            self._status.content = status_html(self._last, self._tab.model.state.phase)
         can = self._tab.availability()
         self._run.disabled = not can.land or (self._last is not None and self._last.state == "running")
         self._design.disabled = not (can.synthesise and self._last is not None and self._last.actuator is not None)

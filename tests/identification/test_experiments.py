@@ -249,3 +249,13 @@ def test_identify_refuses_bad_options_naming_them(args, message, tmp_path):
     (tmp_path / "file.txt").write_text("")
     r = afm("identify", *args, "--out", "identified.json", cwd=tmp_path)
     assert r.returncode == 2 and message in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_a_plan_whose_excitation_the_loop_cannot_sample_is_refused_before_it_runs():
+    raw = load_protocol(PLAN).model_dump(mode="json")
+    next(p for p in raw["phases"] if p["name"] == "dynamics")["excitation"]["f_max_hz"] = 30_000.0
+    plan = parse_protocol(raw, "plan")  # valid as data: the rate is the loop's
+    sim = Simulator(load_design())  # 50 kHz: Nyquist 25 kHz
+    with pytest.raises(ProtocolError, match="at or above the loop's Nyquist frequency 25000 Hz"):
+        Supervisor(sim, plan)
+    assert sim.time_s == 0.0  # nothing ran

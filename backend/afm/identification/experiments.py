@@ -39,9 +39,8 @@ PLAN = "identification"
 DYNAMICS_PHASE = "dynamics"
 HYSTERESIS_PHASES = "hysteresis-"
 TOO_CLOSE_PHASE = "too-close"
-#: samples of the excitation's first period left out of the dynamics record (the loop's transient)
-SETTLE_PERIODS = 1
-#: the hysteresis record's rate: its ramps are slow, a tenth of the loop's rate keeps every slope window full
+#: the hysteresis record keeps every 5th sample (10 kHz of a 50 kHz loop): its ramps are slow, and every 2 V slope
+#: window still holds tens of samples
 HYSTERESIS_DECIMATION = 5
 
 
@@ -99,7 +98,7 @@ def records_from_samples(
             raise IdentificationError(f"the {experiment} samples are not contiguous: the run was interrupted")
         paths.append(
             write_record(folder / f"{experiment}.csv", experiment, stage, time_s[idx], u_v[idx], z_m[idx],
-                         source="afm identify --target (the identification plan)")
+                         source="the identification plan, run by the product on its instrument")
         )  # fmt: skip
     return read_records(paths)
 

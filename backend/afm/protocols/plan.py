@@ -186,8 +186,8 @@ class Excitation(_Strict):
             )
         return self
 
-    def waveform(self, dt_s: float) -> np.ndarray:
-        """One period sampled every ``dt_s``: V, zero mean, RMS ``rms_v``.
+    def check_rate(self, dt_s: float) -> None:
+        """Refuse a band the loop sampled every ``dt_s`` cannot carry.
 
         Raises
         ------
@@ -199,6 +199,10 @@ class Excitation(_Strict):
                 f"the excitation's f_max_hz {self.f_max_hz:g} Hz is at or above the loop's Nyquist frequency "
                 f"{0.5 / dt_s:g} Hz"
             )
+
+    def waveform(self, dt_s: float) -> np.ndarray:
+        """One period sampled every ``dt_s``: V, zero mean, RMS ``rms_v`` (after :meth:`check_rate`)."""
+        self.check_rate(dt_s)
         n = round(self.period_s / dt_s)
         lines = np.arange(math.ceil(self.f_min_hz * self.period_s), math.floor(self.f_max_hz * self.period_s) + 1)
         spectrum = np.zeros(n // 2 + 1, complex)

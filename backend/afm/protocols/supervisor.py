@@ -158,6 +158,9 @@ class Supervisor:
             self.phases.setdefault(p.name, p)
         self.phase_names = list(self.phases)
         protocol.check_travel(sim.fine_travel)  # refused before anything runs
+        for p in protocol.phases:
+            if p.excitation is not None:
+                p.excitation.check_rate(sim.dt)
         self.events: list[Event] = []
         self._blocks: list[np.ndarray] = []
         self._recorded: dict[str, list[np.ndarray]] = {}

@@ -45,6 +45,7 @@ class IdentificationRunner:
         self.target, self.folder, self.on_done = target, folder, on_done
         self._lock = threading.Lock()
         self._status = IdentificationStatus(state="idle")
+        self._starting = False
 
     def status(self) -> IdentificationStatus:
         with self._lock:
@@ -61,15 +62,23 @@ class IdentificationRunner:
             The target refused the plan (the tip not retracted, offline).
         """
         with self._lock:
-            if self._status.state == "running":
-                raise RunInProgress(f"identification run {self._status.run_id} is running")
+            if self._status.state == "running" or self._starting:
+                raise RunInProgress("an identification run is running: follow it with GET /api/identification")
+            self._starting = True
+        try:
+            # outside the lock: the loop takes the command between two ticks, and GET /api/identification (on the
+            # event loop, beside the retract) must never wait for that
             started = start_on_target(self.target)
             run_id = uuid.uuid4().hex[:12]
-            self._status = IdentificationStatus(
+            status = IdentificationStatus(
                 state="running", run_id=run_id, stage=req.stage, started_at=time.time(),
                 message="experiments running on the instrument",
             )  # fmt: skip
-            status = self._status
+            with self._lock:
+                self._status = status
+        finally:
+            with self._lock:
+                self._starting = False
         threading.Thread(target=self._run, args=(run_id, started, req), name="afm-identification", daemon=True).start()
         return status
 

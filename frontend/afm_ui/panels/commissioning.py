@@ -20,6 +20,7 @@ import viser
 
 from afm_shared.schemas import IdentificationRequest, IdentificationStatus
 
+from ..backend_client import BackendError
 from ..tab import Tab
 from .designs import DesignsPanel
 
@@ -127,8 +128,13 @@ class CommissioningPanel:
         self._design.disabled = not (can.synthesise and self._last is not None and self._last.actuator is not None)
 
     async def show_initial(self) -> None:
-        """The service's last run (this tab may open while one runs)."""
-        self._show(await self._tab.backend.identification())
+        """The service's last run (this tab may open while one runs); nothing to say while the instrument is offline."""
+        try:
+            st = await self._tab.backend.identification()
+        except BackendError as exc:  # e.g. 503: the instrument is offline (the status panel says so already)
+            self._status.content = f'<div style="font-size:0.85em">Identification: {html.escape(str(exc))}</div>'
+            return
+        self._show(st)
         if self._last is not None and self._last.state == "running":
             await self._follow()
 

@@ -1,7 +1,7 @@
 """The identification experiments the product runs on its own instrument, and the records they give.
 
 The experiments are a plan like the landings (``identification``,
-``data/protocols/identification.json``), run from the retracted state:
+``data/protocols/experiments/identification.json``), run from the retracted state:
 
 1. ``clearance``: controller 1 extends the fine stage slowly over the
    experiments' whole range while the probe watches; a force detected there

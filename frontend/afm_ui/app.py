@@ -283,18 +283,27 @@ class OperatorUI:
                 next_t = time.monotonic()  # fell far behind (a stall): do not try to catch up
 
     async def keep_leases(self) -> None:
-        """Renew the lease of the tab holding control (it lapses after its duration without requests)."""
-        period = 5.0
+        """Renew the lease of the tab holding control (it lapses after its duration without requests).
+
+        The renewal is queued like the tabs' own commands: after a "Release control" already queued, it
+        finds the tab without its lease and does nothing (sent beside the release, it took the lease again).
+        """
+        period = [5.0]
         while True:
-            await asyncio.sleep(period)
+            await asyncio.sleep(period[0])
             holder = self.model.lease_holder
             for panels in list(self.tabs.values()):
                 if panels.tab.name == holder and panels.tab.session.logged_in:
-                    try:
-                        info = await self.backend.take_control(panels.tab.session)
-                        period = max(1.0, info.duration_s / 3)
-                    except BackendError as exc:
-                        log.warning("lease renewal of %s: %s", holder, exc)
+                    self.commands.control(
+                        "Renew control", lambda s=panels.tab.session: self._renew(s, period),
+                        lambda msg, who=holder: log.warning("lease renewal of %s: %s", who, msg),
+                    )  # fmt: skip
+
+    async def _renew(self, session: Session, period: list[float]) -> None:
+        if session.lease_id is None or not session.logged_in or self.model.lease_holder != session.name:
+            return  # released (or taken away) since the renewal was queued
+        info = await self.backend.take_control(session)
+        period[0] = max(1.0, info.duration_s / 3)
 
     async def refresh_lists(self) -> None:
         """Recorded sweeps and stored designs: on demand (events, new tabs) and every few seconds."""

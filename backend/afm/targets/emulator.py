@@ -3,7 +3,7 @@
 It stands in for the real-time board. The loop is :class:`afm.targets.sim.SimTarget`
 (the reference implementation: same supervisor, same safety rules, paced to
 real time in its own thread), composed to run what the backend *uploaded*
-(:func:`emulated_loop`): the simulator is built from the uploaded design, then its discrete
+(its ``adapt``, :func:`apply_upload`): the simulator is built from the uploaded design, then its discrete
 controllers are compared with the uploaded ones (a difference is reported)
 and replaced by them, as are the force PID, the safety limits and the
 protocols. Before the first upload there is no loop: the tip is held
@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import hashlib
 import json
 import logging
@@ -151,24 +152,6 @@ def apply_upload(sim: Simulator, inst: Installed) -> dict[str, float]:
     sim.set_safety(s.crash_delta_f_hz, s.abort_abs_delta_f_hz)
     sim.fine_travel, sim.u_min, sim.u_max = s.fine_travel_m, s.u_min_v, s.u_max_v
     return report
-
-
-# --- the loop -----------------------------------------------------------------------------------
-
-
-def emulated_loop(inst: Installed, config: SimConfig, speed: float = 1.0) -> SimTarget:
-    """The target's loop: the reference loop runner (:class:`SimTarget`) running what was uploaded.
-
-    Every simulator it builds gets the uploaded controllers, force PID and
-    limits (:func:`apply_upload`; the mismatch report is its
-    ``adaptation``), and it lands only with the uploaded protocols. ``speed``:
-    simulated seconds per wall-clock second (:class:`SimTarget`).
-    """
-    return SimTarget(inst.design, inst.design_id, config, adapt=_installer(inst), protocols=inst.protocols, speed=speed)
-
-
-def _installer(inst: Installed) -> Callable[[Simulator], dict[str, float]]:
-    return lambda sim: apply_upload(sim, inst)
 
 
 # --- one backend connection ---------------------------------------------------------------------
@@ -605,8 +588,12 @@ class Emulator:
             self._warm.join()
         loop = self.loop
         installed = True
+        # every simulator the loop builds for this design runs the uploaded controllers, PID and limits
+        adapt = functools.partial(apply_upload, inst=inst)
         if loop is None:
-            loop = emulated_loop(inst, self.config, self.speed)
+            loop = SimTarget(
+                inst.design, inst.design_id, self.config, adapt=adapt, protocols=inst.protocols, speed=self.speed
+            )
             loop.subscribe(self._on_event)
             loop.start()
             self.loop, self.installed = loop, inst
@@ -614,9 +601,7 @@ class Emulator:
         elif msg.mode == "sync" and self.installed.digest == inst.digest:
             installed = False  # a reconnecting backend: the loop goes on as it is
         else:  # only with the tip retracted (refused otherwise)
-            loop.load_design(
-                inst.design, inst.design_id, adapt=_installer(inst), protocols=inst.protocols, where="the target"
-            )
+            loop.load_design(inst.design, inst.design_id, adapt=adapt, protocols=inst.protocols, where="the target")
             self.installed = inst
             log.info("design %s uploaded", inst.design_id)
         mismatch = loop.adaptation

@@ -631,22 +631,22 @@ class RemoteTarget(EventSource):
             with contextlib.suppress(Exception):
                 sink.done("interrupted", f"the link to the target was lost ({reason})", {})
             link.sweeps.pop(sweep_id, None)
-        self.last_error = reason
-        if self._stop.is_set():
-            return
-        log.warning("target %s offline: %s", self.address, reason)
-        if was_online or not self._offline_announced:
-            self._offline_announced = True
-            self._emit("target_offline", f"target {self.address} offline: {reason}; reconnecting", {"reason": reason})
+        if not self._stop.is_set():
+            log.warning("target %s offline: %s", self.address, reason)
+        self._offline(reason, "reconnecting", again=was_online)
 
     def _unreachable(self, exc: Exception) -> None:
         reason = f"cannot connect to {self.address}: {exc}"
         if reason != self.last_error:
             log.warning("%s", reason)
+        self._offline(reason, "retrying")
+
+    def _offline(self, reason: str, next_step: str, again: bool = False) -> None:
+        """Keep why the link is down; one ``target_offline`` event per outage (``again``: a new one)."""
         self.last_error = reason
-        if not self._offline_announced and not self._stop.is_set():
+        if (again or not self._offline_announced) and not self._stop.is_set():
             self._offline_announced = True
-            self._emit("target_offline", f"target {self.address} offline: {reason}; retrying", {"reason": reason})
+            self._emit("target_offline", f"target {self.address} offline: {reason}; {next_step}", {"reason": reason})
 
     # --- helpers -------------------------------------------------------------------------------
     def _template(self, design: DesignDocument, design_id: str, rate: float) -> wire.Upload:

@@ -215,10 +215,7 @@ class SimTarget(EventSource):
         except Exception as exc:  # a bug must not leave the tip where it is: report it, retract, go on
             log.exception("the loop's tick failed")
             message = f"internal error of the loop ({type(exc).__name__}: {exc}); tip retracted"
-            self._sweep_end("failed", message)
-            self.sup = self._safety_supervisor()
-            self.sup.fault(message)
-            self.selector, self.mode, self.last_fault = "controller2", "retracting", message
+            self._start_retract("failed", message, supervisor=self._safety_supervisor())
 
     def _supervisor(self, protocol: Protocol, **live) -> Supervisor:
         """A supervisor of ``protocol`` on this loop: its events to the subscribers, its rows to the telemetry."""
@@ -310,15 +307,19 @@ class SimTarget(EventSource):
     def retract(self, origin: str) -> None:
         """Always accepted: the safety stop."""
 
-        def go():
-            self._sweep_end("interrupted", f"interrupted by a retract ({origin})")
-            if self.sup is None:  # nothing running: a supervisor just for the retract sequence
-                self.sup = self._safety_supervisor()
-            self.sup.retract(origin)
-            self.selector = "controller2"
-            self.mode = "retracting"
+        self._call(lambda: self._start_retract("interrupted", f"interrupted by a retract ({origin})", origin=origin))
 
-        self._call(go)
+    def _start_retract(self, sweep_state: str, message: str, *, origin: str | None = None, supervisor=None) -> None:
+        """End any sweep, then the retract sequence: the operator's (``origin`` given), else a fault's."""
+        self._sweep_end(sweep_state, message)
+        # the running supervisor retracts; with nothing running, one just for the retract sequence
+        self.sup = supervisor or self.sup or self._safety_supervisor()
+        if origin is not None:
+            self.sup.retract(origin)
+        else:
+            self.sup.fault(message)
+            self.last_fault = message
+        self.selector, self.mode = "controller2", "retracting"
 
     def retract_as_fault(self, cause: str, by: str, reason: str) -> bool:
         """Retract by the supervisor's retract sequence, reported as a fault (a lost link, a watchdog).
@@ -334,11 +335,7 @@ class SimTarget(EventSource):
             if idle and self.mode in ("retracted", "fault") and self.sim.fine_retracted:
                 self._event("fault", f"{cause}; the tip was already retracted", reason=reason)
                 return False
-            self._sweep_end("interrupted", message)
-            if self.sup is None:  # nothing running: a supervisor just for the retract sequence
-                self.sup = self._safety_supervisor()
-            self.sup.fault(message)
-            self.selector, self.mode, self.last_fault = "controller2", "retracting", message
+            self._start_retract("interrupted", message)
             return True
 
         return self._call(go)

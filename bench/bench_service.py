@@ -34,7 +34,7 @@ def _rss_mb(pid: int) -> float:
     return float("nan")
 
 
-def _serve(data: Path, max_telemetry_clients: int) -> None:
+def _serve(data: Path, max_telemetry_clients: int, loop_process: bool = False) -> None:
     """``afm serve`` with another telemetry client cap (not an option of the command: a setting)."""
     import uvicorn
 
@@ -42,7 +42,9 @@ def _serve(data: Path, max_telemetry_clients: int) -> None:
     from afm.service.app import create_app
     from afm.service.settings import Settings
 
-    settings = Settings.from_env(host="127.0.0.1", port=0, data_dir=data, max_telemetry_clients=max_telemetry_clients)
+    settings = Settings.from_env(
+        host="127.0.0.1", port=0, data_dir=data, max_telemetry_clients=max_telemetry_clients, loop_process=loop_process
+    )
     sock = _listen(settings.host, settings.port)
     app = create_app(settings, live_loop=True)
     print(f"afm serve: http://127.0.0.1:{sock.getsockname()[1]} (API docs at /docs)", flush=True)
@@ -51,11 +53,12 @@ def _serve(data: Path, max_telemetry_clients: int) -> None:
 
 
 class Backend:
-    def __init__(self, data: Path, max_telemetry_clients: int | None = None):
+    def __init__(self, data: Path, max_telemetry_clients: int | None = None, loop_process: bool = False):
         env = {k: v for k, v in os.environ.items() if not k.startswith("AFM_")}
         args = [sys.executable, "-m", "afm.cli", "serve", "--port", "0", "--data", str(data)]
+        args += ["--loop-process"] if loop_process else []
         if max_telemetry_clients is not None:
-            args = [sys.executable, __file__, "--serve", str(data), str(max_telemetry_clients)]
+            args = [sys.executable, __file__, "--serve", str(data), str(max_telemetry_clients), str(int(loop_process))]
         self.proc = subprocess.Popen(
             args,
             stdout=subprocess.PIPE,
@@ -69,7 +72,8 @@ class Backend:
                 break
         while True:
             try:
-                if httpx.get(f"{self.url}/api/health", timeout=2).status_code == 200:
+                h = httpx.get(f"{self.url}/api/health", timeout=2)
+                if h.status_code == 200 and h.json().get("target_online", True):
                     break
             except httpx.TransportError:
                 time.sleep(0.1)
@@ -149,13 +153,19 @@ def telemetry(url: str, k: int, seconds: float = 10.0, rate_hz: float = 1000.0, 
 
 #: the telemetry clients the scaling rows connect (the cap raised out of the way)
 SCALING_CLIENTS = (1, 10, 16, 32, 50, 200)
+#: the same with the loop in its own process (60 s a row)
+PROCESS_CLIENTS = (1, 10, 50, 200)
 
 
-def scaling(clients: tuple[int, ...], seconds: float, encoding: str = "json") -> list[dict]:
-    """Telemetry to k clients at 1 kHz with the cap out of the way: age of the oldest sample, loop misses."""
+def scaling(clients: tuple[int, ...], seconds: float, encoding: str = "json", loop: str = "thread") -> list[dict]:
+    """Telemetry to k clients at 1 kHz with the cap out of the way: age of the oldest sample, loop misses.
+
+    ``loop``: ``"thread"``, the simulated loop in the service's process (``afm serve``); ``"process"``, in a
+    process of its own (``afm serve --loop-process``): it shares no GIL with the service's clients.
+    """
     rows = []
     with tempfile.TemporaryDirectory() as d:
-        b = Backend(Path(d), max_telemetry_clients=max(clients) + 8)
+        b = Backend(Path(d), max_telemetry_clients=max(clients) + 8, loop_process=loop == "process")
         try:
             time.sleep(2.0)
             for k in clients:
@@ -163,7 +173,7 @@ def scaling(clients: tuple[int, ...], seconds: float, encoding: str = "json") ->
                 res = asyncio.run(_clients(b.url, k, seconds, 1000.0, encoding))
                 lat = np.concatenate([np.array(x) for _, x, _ in res])
                 rows.append({
-                    "clients": k, "encoding": encoding, "seconds": seconds,
+                    "clients": k, "encoding": encoding, "loop": loop, "seconds": seconds,
                     "rate_hz_min": min(n / seconds for n, _, _ in res),
                     "age_p50_ms": float(np.percentile(lat, 50) * 1e3),
                     "age_p95_ms": float(np.percentile(lat, 95) * 1e3),
@@ -207,6 +217,12 @@ def main(quick: bool = False) -> dict:
         finally:
             b.stop()
     grow = [row for enc in ("json", "binary") for row in scaling(SCALING_CLIENTS, 4.0 if quick else 8.0, enc)]
+    # issue 14's table: the loop in a process of its own (afm target-emulator), 60 s a row
+    grow += [
+        row
+        for enc in ("json", "binary")
+        for row in scaling(PROCESS_CLIENTS, 4.0 if quick else 60.0, enc, loop="process")
+    ]
     res = {"backend_idle_rss_mb": idle_rss, "telemetry": tele, "synthesis": synth, "telemetry_scaling": grow}
     write("service", res)
     return res
@@ -214,7 +230,7 @@ def main(quick: bool = False) -> dict:
 
 if __name__ == "__main__":
     if sys.argv[1:2] == ["--serve"]:
-        _serve(Path(sys.argv[2]), int(sys.argv[3]))
+        _serve(Path(sys.argv[2]), int(sys.argv[3]), sys.argv[4] == "1")
     elif sys.argv[1:2] == ["--synthesis"]:  # only the deadline misses during a paper-preset job, 60 s
         with tempfile.TemporaryDirectory() as d:
             backend = Backend(Path(d))
@@ -225,5 +241,8 @@ if __name__ == "__main__":
                 backend.stop()
     elif sys.argv[1:2] == ["--scaling"]:
         print(json.dumps([r for enc in ("json", "binary") for r in scaling(SCALING_CLIENTS, 8.0, enc)], indent=1))
+    elif sys.argv[1:2] == ["--scaling-process"]:  # issue 14's table: the loop in its own process, 60 s a row
+        rows = [r for enc in ("json", "binary") for r in scaling(PROCESS_CLIENTS, 60.0, enc, loop="process")]
+        print(json.dumps(rows, indent=1))
     else:
         print(json.dumps(main(quick="--quick" in sys.argv), indent=1))

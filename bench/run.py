@@ -22,6 +22,9 @@ import bench_synthesis
 import bench_ui
 from common import RESULTS, machine
 
+#: where the simulated loop ran in a telemetry scaling row (bench_service.scaling's ``loop``)
+LOOP_WHERE = {"thread": "loop in the service's process", "process": "loop in its own process"}
+
 
 def _row(name: str, r: dict) -> str:
     return f"| {name} | {r['median_s']:.4g} | {r['min_s']:.4g} | {r['max_s']:.4g} | {r['runs']} |"
@@ -85,7 +88,8 @@ def main() -> None:
         )
     for g in v["telemetry_scaling"]:
         say(
-            f"- telemetry scaling (cap raised), {g['clients']} {g.get('encoding', 'json')} client(s) at 1 kHz for "
+            f"- telemetry scaling (cap raised, {LOOP_WHERE[g.get('loop', 'thread')]}), {g['clients']} "
+            f"{g.get('encoding', 'json')} client(s) at 1 kHz for "
             f"{g['seconds']:.0f} s: slowest "
             f"{g['rate_hz_min']:.0f} Hz, age of the oldest sample p50 {g['age_p50_ms']:.1f} ms, p95 "
             f"{g['age_p95_ms']:.1f} ms, p99 {g['age_p99_ms']:.1f} ms; loop deadline misses {g['deadline_misses']}"

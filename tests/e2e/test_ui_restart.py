@@ -12,10 +12,11 @@ import itertools
 import os
 import signal
 import time
-from pathlib import Path
 
 import pytest
 from playwright.sync_api import expect
+
+from tests.processes import alive, children
 
 from .conftest import Stack, start_ui
 from .operator_page import OperatorPage
@@ -23,32 +24,11 @@ from .operator_page import OperatorPage
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("e2e")]
 
 
-def _children(pid: int) -> list[tuple[int, str]]:
-    """(pid, command line) of the live child processes of ``pid``."""
-    out = []
-    for proc in Path("/proc").glob("[0-9]*"):
-        try:
-            fields = (proc / "stat").read_text().rsplit(")", 1)[1].split()
-            cmdline = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode()
-        except OSError:
-            continue  # the process ended while we looked
-        if int(fields[1]) == pid and fields[0] != "Z":
-            out.append((int(proc.name), cmdline))
-    return out
-
-
 def ui_server_pid(launcher_pid: int) -> int:
     """The ``python -m afm_ui`` process ``afm ui`` (a launcher) started: the one serving the page."""
-    found = [pid for pid, cmd in _children(launcher_pid) if "-m afm_ui" in cmd]
-    assert len(found) == 1, _children(launcher_pid)
+    found = [pid for pid, cmd in children(launcher_pid) if "-m afm_ui" in cmd]
+    assert len(found) == 1, children(launcher_pid)
     return found[0]
-
-
-def _alive(pid: int) -> bool:
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
 
 
 def test_the_ui_killed_and_restarted_while_the_tip_is_regulated(safe_stack: Stack, browser, request):
@@ -74,7 +54,7 @@ def test_the_ui_killed_and_restarted_while_the_tip_is_regulated(safe_stack: Stac
     ui_pid = ui_server_pid(stack.ui.proc.pid)
     os.kill(ui_pid, signal.SIGKILL)
     assert stack.ui.proc.wait(10) != 0
-    assert not _alive(ui_pid)
+    assert not alive(ui_pid)
     seen = []
     end = time.monotonic() + 3.0
     while time.monotonic() < end:  # the loop does not notice: still regulated, its time running, control kept
@@ -115,9 +95,9 @@ def test_a_killed_ui_launcher_takes_its_ui_process_along(safe_stack: Stack):
         launcher.proc.kill()
         launcher.proc.wait(10)
         deadline = time.monotonic() + 10
-        while _alive(child) and time.monotonic() < deadline:
+        while alive(child) and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert not _alive(child), f"the UI process {child} still serves {url} after its launcher was killed"
+        assert not alive(child), f"the UI process {child} still serves {url} after its launcher was killed"
     finally:
-        if _alive(child):  # the orphan this test made: ended by its pid
+        if alive(child):  # the orphan this test made: ended by its pid
             os.kill(child, signal.SIGKILL)

@@ -49,6 +49,11 @@ def register(sub) -> None:
         help="pace of the simulated instrument, simulated seconds per second (default 1: real time; at most 10)",
     )
     p.add_argument(
+        "--loop-process",
+        action="store_true",
+        help="run the simulated instrument in a process of its own (its loop out of reach of the service's load)",
+    )
+    p.add_argument(
         "--data",
         type=Path,
         metavar="DIR",
@@ -96,6 +101,7 @@ def run_serve_cmd(args) -> int:
         data_dir=args.data,
         sim_file=args.sim,
         sim_speed=args.sim_speed,
+        loop_process=args.loop_process,
         lease_s=args.lease_s,
         allowed_hosts=tuple(args.allowed_host) if args.allowed_host else None,
     )
@@ -118,6 +124,8 @@ def run_serve_cmd(args) -> int:
     shown = f"[{host}]" if ":" in host else host
     print(f"afm serve: http://{shown}:{port} (API docs at /docs)", flush=True)
     sim = f" (simulation settings {settings.sim_file})" if settings.sim_file is not None else ""
+    if settings.loop_process:
+        sim += f", its loop in a process of its own at {app.state.target.address}"
     print(f"target {settings.target}{sim}; data in {settings.data_dir}", flush=True)
     print(f"operator token: {app.state.token_source}", flush=True)
     if host in ("0.0.0.0", "::"):

@@ -165,6 +165,10 @@ def make_target(settings: Settings, store: Store):
         design_id = BUNDLED_DESIGN_ID
     doc = parse_design(json.loads(store.designs.document(design_id)), f"design {design_id}")
     spec = settings.target_spec
+    if spec.kind == "sim" and settings.loop_process:
+        from afm.targets.loop_process import LoopProcessTarget
+
+        return LoopProcessTarget(doc, design_id, sim_file=settings.sim_file, speed=settings.sim_speed)
     if spec.kind == "sim":
         from afm.simulation.config import load_sim_config
         from afm.targets.sim import SimTarget

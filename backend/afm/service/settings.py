@@ -95,6 +95,11 @@ class Settings:
         The physics, the plans and every record are in simulated time: a
         landing at 4 takes a quarter of the wall time with the same curve.
         For demonstrations and the test suite, not for timing studies.
+    loop_process : bool
+        Run the simulated instrument in a process of its own
+        (``afm target-emulator`` as a child, reached over loopback like a
+        board, :mod:`afm.targets.loop_process`): nothing the service does
+        (many telemetry clients) can delay its loop. Simulated target only.
     allowed_hosts : tuple of str
         Host names (no port) the service answers in the ``Host`` header, on
         top of this machine's loopback names and ``host``
@@ -137,6 +142,7 @@ class Settings:
     lease_s: float = 30.0
     sim_file: Path | None = None
     sim_speed: float = 1.0
+    loop_process: bool = False
     allowed_hosts: tuple[str, ...] = ()
     control_body_bytes: int = 16 * 1024
     upload_body_bytes: int = 1024 * 1024
@@ -159,6 +165,8 @@ class Settings:
         speed = check_sim_speed(self.sim_speed)
         if parse_target(self.target).kind != "sim" and speed != 1:
             raise SettingsError("sim_speed applies to the simulated target only (target 'sim')")
+        if self.loop_process and parse_target(self.target).kind != "sim":
+            raise SettingsError("a loop process applies to the simulated target only (target 'sim')")
         if not (isinstance(self.lease_s, (int, float)) and math.isfinite(self.lease_s) and 0 < self.lease_s <= 3600):
             raise SettingsError(f"lease duration must be between 0 and 3600 s, got {self.lease_s!r}")
         if self.operator_token is not None:

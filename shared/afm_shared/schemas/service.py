@@ -45,6 +45,11 @@ class HealthResponse(_Msg):
     version: str
     target_kind: Literal["sim", "tcp"]
     target_address: str | None = None
+    loop_process: bool = Field(
+        default=False,
+        description="the simulated instrument runs in a process of its own, reached at target_address "
+        "(afm serve --loop-process)",
+    )
     target_online: bool
     loop_mode: str
     loop_rate_hz: float

@@ -24,7 +24,9 @@ def target_health(settings: Settings, target: object | None) -> dict:
     ``loop_rate_hz``, ``deadline_misses``, ``worst_lateness_s``).
     """
     spec = settings.target_spec
-    fields = {"target_kind": spec.kind, "target_address": spec.address}
+    fields = {"target_kind": spec.kind, "target_address": spec.address, "loop_process": settings.loop_process}
+    if settings.loop_process and target is not None:
+        fields["target_address"] = target.address
     if target is None:
         return fields | {
             "target_online": False,

@@ -1,0 +1,95 @@
+"""The simulated AFM in a process of its own: ``afm target-emulator`` as the service's child, over loopback.
+
+In the service's process the simulated loop shares the GIL with every
+request, WebSocket client and encoder: a thread at normal priority that is
+descheduled while it holds the GIL (the machine busy) stalls the loop's
+real-time thread waiting for it. With 200 telemetry clients at 1 kHz that
+cost 7-15 deadline misses in 30 s on the 2-core VM. A child process running
+the emulator (its loop and its few connection threads all on real-time
+priority, :mod:`afm.targets.emulator`) shares nothing with the service but
+the loopback link of ``afm-target/1``: 0 misses in the same runs
+(``python bench/bench_service.py --scaling-process``, README "Benchmarks").
+The service reaches it as any target, through :class:`RemoteTarget`: the
+same retract, watchdog, upload and telemetry paths as a real-time board.
+"""
+
+from __future__ import annotations
+
+import re
+import select
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from afm.children import start_child
+from afm.errors import AFMError
+from afm.targets.remote import RemoteTarget
+from afm_shared.schemas import DesignDocument
+
+#: how long the child may take to import, bind and announce its address
+START_TIMEOUT_S = 60.0
+_READY = re.compile(r"listening on tcp://(?:\[(?P<ip6>[^\]]+)\]|(?P<host>[^:\s]+)):(?P<port>\d+)")
+
+
+def start_emulator_child(sim_file: Path | None = None, speed: float = 1.0) -> tuple[subprocess.Popen, str, int]:
+    """Start ``afm target-emulator`` on a free loopback port; returns the process and where it listens.
+
+    The child ends with this process (:func:`afm.children.start_child`).
+
+    Raises
+    ------
+    AFMError
+        The child exited, or announced no address within :data:`START_TIMEOUT_S`.
+    """
+    args = [sys.executable, "-m", "afm.cli", "target-emulator", "--host", "127.0.0.1", "--port", "0", "--quiet"]
+    if sim_file is not None:
+        args += ["--sim", str(sim_file)]
+    if speed != 1:
+        args += ["--sim-speed", f"{speed:g}"]
+    proc = start_child(args, stdout=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + START_TIMEOUT_S
+    seen = []
+    while time.monotonic() < deadline:
+        if not select.select([proc.stdout], [], [], max(deadline - time.monotonic(), 0.0))[0]:
+            break
+        line = proc.stdout.readline()
+        if not line:  # the child exited (its reason is on the shared stderr)
+            proc.wait()
+            raise AFMError(f"the simulated loop's process exited with {proc.returncode}: {''.join(seen).strip()}")
+        seen.append(line)
+        if m := _READY.search(line):
+            return proc, m["ip6"] or m["host"], int(m["port"])
+    proc.kill()
+    proc.wait()
+    raise AFMError(f"the simulated loop's process announced no address within {START_TIMEOUT_S:g} s")
+
+
+class LoopProcessTarget(RemoteTarget):
+    """:class:`RemoteTarget` of an emulator this object started, and stops (``afm serve --loop-process``).
+
+    Parameters
+    ----------
+    design : DesignDocument
+    design_id : str
+    sim_file : Path, optional
+        Simulation settings of the child (``afm target-emulator --sim``).
+    speed : float
+        Its pace (``--sim-speed``).
+    """
+
+    def __init__(self, design: DesignDocument, design_id: str, *, sim_file: Path | None = None, speed: float = 1.0):
+        self.child, host, port = start_emulator_child(sim_file, speed)
+        super().__init__(host, port, design, design_id)
+
+    def stop(self) -> None:
+        """Leave the emulator in order (it retracts the tip), then end its process."""
+        try:
+            super().stop()
+        finally:
+            self.child.terminate()
+            try:
+                self.child.wait(10)
+            except subprocess.TimeoutExpired:
+                self.child.kill()
+                self.child.wait()

@@ -1,0 +1,46 @@
+"""``afm serve --loop-process``: the simulated instrument in a process of its own, reached over loopback.
+
+The loop's real time itself is a benchmark (``python bench/bench_service.py --scaling-process``: deadline
+misses with 1 to 200 telemetry clients), not a test: a test may not depend on the machine's load.
+"""
+
+from __future__ import annotations
+
+import time
+
+import httpx
+import pytest
+
+from afm.service.settings import Settings, SettingsError
+from tests.processes import alive, children
+
+from .conftest import serve_cli, wait_loop
+
+
+def test_a_loop_process_lands_retracts_and_ends_with_the_service(tmp_path):
+    with serve_cli(tmp_path, "--loop-process") as svc:
+        deadline = time.monotonic() + 60
+        while not (h := httpx.get(f"{svc.url}/api/health").json())["target_online"]:
+            assert time.monotonic() < deadline, h
+            time.sleep(0.1)
+        emulators = [pid for pid, cmd in children(svc.process.pid) if "target-emulator" in cmd]
+        assert len(emulators) == 1, children(svc.process.pid)
+        assert h["loop_process"] and h["target_kind"] == "sim"
+        assert h["target_address"].startswith("127.0.0.1:")
+        op = svc.client()
+        op.post("/api/loop/land", json={}).raise_for_status()
+        st = wait_loop(op, lambda s: s["mode"] == "in_contact_region", 90)
+        assert st["target_kind"] == "tcp" and st["contact_detected"]  # the loop's own state, over the wire
+        op.post("/api/loop/retract", json={"reason": "test"}).raise_for_status()
+        wait_loop(op, lambda s: s["mode"] == "retracted", 30)
+        svc.process.kill()  # SIGKILL: the service cannot stop its child itself
+        svc.process.wait()
+    deadline = time.monotonic() + 20
+    while alive(emulators[0]):  # the kernel ends it with its parent (PR_SET_PDEATHSIG)
+        assert time.monotonic() < deadline, "the loop's process outlived the service"
+        time.sleep(0.1)
+
+
+def test_a_loop_process_is_for_the_simulated_target_only(tmp_path):
+    with pytest.raises(SettingsError, match="simulated target only"):
+        Settings(data_dir=tmp_path, target="tcp://127.0.0.1:5020", loop_process=True)

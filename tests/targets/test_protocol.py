@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import itertools
 import math
+import os
 import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -344,6 +346,20 @@ def test_a_silent_backend_trips_the_watchdog_and_the_next_one_is_told(raw_client
 
 
 @pytest.mark.slow
+def test_every_thread_of_the_emulator_runs_with_its_loops_scheduling(raw_clients, upload):
+    # a thread at a lower priority than the loop's, descheduled while it holds the GIL, would stall the loop
+    with emulator() as em:
+        c = raw_clients(em.port)
+        assert c.request(lambda i: upload.model_copy(update={"id": i}))["type"] == "ack"  # the loop runs
+        tasks = Path(f"/proc/{em.proc.process.pid}/task")
+        policies = {int(t.name): os.sched_getscheduler(int(t.name)) for t in tasks.iterdir()}
+        # the main thread, the watchdog, the connection's reader, writer and commands threads and the loop's
+        assert len(policies) >= 6, policies
+        # real-time where the system grants it (this machine: root), normal for all where it does not
+        assert len(set(policies.values())) == 1, policies
+        assert c.request(lambda i: Ping(id=i, t=0.0))["type"] == "ack"
+
+
 def test_a_backend_that_does_not_read_loses_telemetry_not_the_loop(raw_clients, upload):
     with emulator() as em:
         c = raw_clients(em.port, rcvbuf=4096)

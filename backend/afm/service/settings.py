@@ -98,8 +98,9 @@ class Settings:
     loop_process : bool
         Run the simulated instrument in a process of its own
         (``afm target-emulator`` as a child, reached over loopback like a
-        board, :mod:`afm.targets.loop_process`): nothing the service does
-        (many telemetry clients) can delay its loop. Simulated target only.
+        board, :mod:`afm.targets.loop_process`): the service's load (many
+        telemetry clients) no longer stalls its loop through the GIL.
+        Simulated target only.
     allowed_hosts : tuple of str
         Host names (no port) the service answers in the ``Host`` header, on
         top of this machine's loopback names and ``host``

@@ -478,7 +478,7 @@ class Emulator:
         assert self._listener is not None, "bind() first"
         # the threads that serve a backend (started from here: they inherit it) on real-time priority as the loop
         # is: at normal priority one descheduled by a busy machine while it holds the GIL would stall the loop's
-        # thread waiting for it (with 200 telemetry clients on the service: 6-8 deadline misses in 30 s, none so)
+        # thread waiting for it (200 telemetry clients on the service: 6-8 deadline misses in 20-30 s; none so)
         log.info("connection threads: %s", request_real_time())
         self._watchdog = threading.Thread(target=self._watch, name="afm-emulator-watchdog", daemon=True)
         self._watchdog.start()

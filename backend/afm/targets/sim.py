@@ -312,8 +312,10 @@ class SimTarget(EventSource):
     def _start_retract(self, sweep_state: str, message: str, *, origin: str | None = None, supervisor=None) -> None:
         """End any sweep, then the retract sequence: the operator's (``origin`` given), else a fault's."""
         self._sweep_end(sweep_state, message)
-        # the running supervisor retracts; with nothing running, one just for the retract sequence
-        self.sup = supervisor or self.sup or self._safety_supervisor()
+        if supervisor is not None:
+            self.sup = supervisor
+        elif self.sup is None:  # nothing running: a supervisor just for the retract sequence
+            self.sup = self._safety_supervisor()
         if origin is not None:
             self.sup.retract(origin)
         else:

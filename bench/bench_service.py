@@ -16,6 +16,7 @@ import re
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -78,8 +79,6 @@ class Backend:
             except httpx.TransportError:
                 time.sleep(0.1)
         self.token = (data / "operator-token").read_text().strip()
-        import threading
-
         threading.Thread(target=lambda: [None for _ in self.proc.stdout], daemon=True).start()
 
     def health(self) -> dict:
@@ -186,6 +185,51 @@ def scaling(clients: tuple[int, ...], seconds: float, encoding: str = "json", lo
     return rows
 
 
+def _steal_jiffies() -> list[int]:
+    """Per CPU, the time the hypervisor ran something else while this VM's CPU wanted to run (``/proc/stat``)."""
+    with open("/proc/stat") as f:
+        return [int(line.split()[8]) for line in f if line.startswith("cpu") and not line.startswith("cpu ")]
+
+
+def misses_and_steal(seconds: float, clients: int = 1, window_s: float = 0.15) -> dict:
+    """The loop in its own process, ``clients`` at 1 kHz: when its misses come, and when the hypervisor steals.
+
+    Health and ``/proc/stat`` polled every 20 ms; a miss counts as near a steal when one of the CPUs lost time
+    within ``window_s`` of it; ``chance`` is the fraction of random instants as near one.
+    """
+    with tempfile.TemporaryDirectory() as d:
+        b = Backend(Path(d), max_telemetry_clients=clients + 8, loop_process=True)
+        try:
+            misses, steals = [], []
+            last_m, last_s = b.health()["deadline_misses"], _steal_jiffies()
+            done = threading.Event()
+
+            def watch() -> None:
+                nonlocal last_m, last_s
+                while not done.is_set():
+                    now = time.monotonic()
+                    m, s = b.health()["deadline_misses"], _steal_jiffies()
+                    misses.extend([now] * (m - last_m))
+                    if s != last_s:
+                        steals.append(now)
+                    last_m, last_s = m, s
+                    time.sleep(0.02)
+
+            w = threading.Thread(target=watch, daemon=True)
+            w.start()
+            asyncio.run(_clients(b.url, clients, seconds, 1000.0))
+            done.set()
+            w.join()
+        finally:
+            b.stop()
+    near = sum(any(abs(m - s) <= window_s for s in steals) for m in misses)
+    rng = np.random.default_rng(0)
+    t0, t1 = (min(misses + steals), max(misses + steals)) if misses and steals else (0.0, 1.0)
+    chance = float(np.mean([any(abs(r - s) <= window_s for s in steals) for r in rng.uniform(t0, t1, 1000)]))
+    return {"seconds": seconds, "clients": clients, "misses": len(misses), "steal_events": len(steals),
+            "misses_near_steal": near, "chance": chance}  # fmt: skip
+
+
 def misses_during_synthesis(b: Backend, seconds: float) -> dict:
     before = b.health()["deadline_misses"]
     h = {"Authorization": f"Bearer {b.token}", "X-AFM-Client": "bench"}
@@ -241,6 +285,8 @@ if __name__ == "__main__":
                 backend.stop()
     elif sys.argv[1:2] == ["--scaling"]:
         print(json.dumps([r for enc in ("json", "binary") for r in scaling(SCALING_CLIENTS, 8.0, enc)], indent=1))
+    elif sys.argv[1:2] == ["--steal"]:  # the loop process's misses against the hypervisor's steal time, 90 s
+        print(json.dumps(misses_and_steal(90.0, clients=int(sys.argv[2]) if len(sys.argv) > 2 else 1), indent=1))
     elif sys.argv[1:2] == ["--scaling-process"]:  # issue 14's table: the loop in its own process, 60 s a row
         rows = [r for enc in ("json", "binary") for r in scaling(PROCESS_CLIENTS, 60.0, enc, loop="process")]
         print(json.dumps(rows, indent=1))

@@ -277,7 +277,7 @@ if __name__ == "__main__":
         _serve(Path(sys.argv[2]), int(sys.argv[3]), sys.argv[4] == "1")
     elif sys.argv[1:2] == ["--synthesis"]:  # only the deadline misses during a paper-preset job, 60 s
         with tempfile.TemporaryDirectory() as d:
-            backend = Backend(Path(d))
+            backend = Backend(Path(d), loop_process="--loop-process" in sys.argv)
             try:
                 time.sleep(2.0)
                 print(json.dumps(misses_during_synthesis(backend, 60.0) | {"health": backend.health()}, indent=1))

@@ -7,10 +7,10 @@ real-time thread waiting for it. With 200 telemetry clients at 1 kHz that
 cost 7-15 deadline misses in 30 s on the 2-core VM. A child process running
 the emulator (its loop and its few connection threads all on real-time
 priority, :mod:`afm.targets.emulator`) shares nothing with the service but
-the loopback link of ``afm-target/1``: 0 or 1 miss in 30-60 s with the same
-200 clients (``python bench/bench_service.py --scaling-process``, README
-"Benchmarks", which also shows what is left: a few misses, each just late,
-in a fresh loop process's first minute).
+the loopback link of ``afm-target/1``: 0, 1 and 0 misses in 60 s with the
+same 200 clients (``python bench/bench_service.py --scaling-process``, README
+"Benchmarks", which also shows what is left: a few misses at low load,
+most of them when the hypervisor takes the CPU away, ``--steal``).
 The service reaches it as any target, through :class:`RemoteTarget`: the
 same retract, watchdog, upload and telemetry paths as a real-time board.
 """

@@ -39,6 +39,30 @@ def state_update_macs(sim: Simulator) -> int:
     return macs
 
 
+#: the simulation settings' effects, switched off one at a time by :func:`per_effect`
+EFFECTS = ("hysteresis", "true_delay", "quantisation", "sensor_noise", "drift", "saturation", "probe")
+
+
+def per_effect(design, cfg, repeat: int) -> dict[str, float]:
+    """Seconds per sample (the fastest of ``repeat`` runs) with every effect on, each one off in turn, all off.
+
+    Where a sample's time goes: ``probe`` off also takes the PLL, the crash guard's estimator and the
+    sensor supervision of Delta-f out of the loop.
+    """
+    variants = {"all": cfg, "linear": cfg.linear()}
+    for name in EFFECTS:
+        variants[f"without {name}"] = cfg.model_copy(
+            update={name: getattr(cfg, name).model_copy(update={"enabled": False})}
+        )
+    out = {}
+    for label, c in variants.items():
+        sim = Simulator(design, config=c, decimation=50)
+        sim.set_reference("hold", value=0.5e-6)
+        sim.advance(2000)
+        out[label] = timed(lambda s=sim: s.advance(50_000), repeat=repeat)["min_s"] / 50_000  # the least disturbed
+    return out
+
+
 def main(quick: bool = False) -> dict:
     design = load_design()
     cfg = load_sim_config()
@@ -75,6 +99,7 @@ def main(quick: bool = False) -> dict:
         "core_fma_per_s": rate,
         "lower_bound_per_sample_s": macs / rate,
         "ratio_to_lower_bound": per_sample / (macs / rate),
+        "per_sample_s_by_effect": per_effect(design, cfg, repeat=3 if quick else 7),
     }
     write("simulation", res)
     return res

@@ -57,6 +57,8 @@ def main() -> None:
         f"{m['ratio_to_lower_bound']:.0f}x the arithmetic lower bound "
         f"({m['state_update_macs_per_sample']} multiply-adds at {m['core_fma_per_s'] / 1e9:.0f} G/s)"
     )
+    by_effect = ", ".join(f"{k} {v * 1e9:.0f}" for k, v in m["per_sample_s_by_effect"].items())
+    say(f"- ns per sample by effect (each one off in turn): {by_effect}")
     idf = bench_identification.main(quick)
     say(
         f"- identification, the default experiment set (the 'identification' plan): "

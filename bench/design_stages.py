@@ -1,0 +1,58 @@
+"""Where the paper preset's design spends its time: each stage of a candidate's score, timed.
+
+Usage: ``python bench/design_stages.py``. Wraps the functions the search's objective
+(:class:`afm.synthesis.robustify.Objective`) calls, runs one paper-preset design, prints the
+seconds and calls per stage, most first (the stages nest: a radius includes its eigenvalues).
+A diagnostic, not a benchmark: the wrappers add their own small cost.
+"""
+
+from __future__ import annotations
+
+import collections
+import functools
+import time
+
+import numpy as np
+
+import afm.synthesis.robustify as rb
+from afm.design import load_preset, run_design
+
+SECONDS: collections.Counter = collections.Counter()
+CALLS: collections.Counter = collections.Counter()
+
+
+def _timed(label, fn):
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        t0 = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            key = label(*args) if callable(label) else label
+            SECONDS[key] += time.perf_counter() - t0
+            CALLS[key] += 1
+
+    return wrapper
+
+
+def main() -> None:
+    for name in ("build_controller", "controller_poles", "compensator_is_stable", "stack_closed_loops",
+                 "step_analysis", "check_specs"):  # fmt: skip
+        setattr(rb, name, _timed(name, getattr(rb, name)))
+    rb.ImplementedLoops.radius = _timed(lambda self, ctl: f"implemented radius, {self.g} models",
+                                        rb.ImplementedLoops.radius)  # fmt: skip
+    eigvals = np.linalg.eigvals
+    rb.np.linalg.eigvals = _timed(lambda a: f"eigvals {np.shape(a)}", eigvals)
+    try:
+        t0 = time.perf_counter()
+        run_design(load_preset("paper"))
+        total = time.perf_counter() - t0
+    finally:
+        rb.np.linalg.eigvals = eigvals
+    print(f"paper preset design: {total:.2f} s")
+    for key, sec in SECONDS.most_common(20):
+        print(f"{sec:8.2f} s {100 * sec / total:5.1f} % {CALLS[key]:7d} calls  {key}")
+
+
+if __name__ == "__main__":
+    main()

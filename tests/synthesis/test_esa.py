@@ -8,8 +8,6 @@ from afm.model.controller import closed_loop
 from afm.synthesis.esa import (
     Assignment,
     ObserverBank,
-    _constraint_vectors,
-    constraint_vector,
     esa_controller,
     modal_observer,
     solve_gains,
@@ -27,18 +25,6 @@ def test_modal_observer_rows_satisfy_equation_7(nominal):
     lhs = blk.U @ nominal.A + blk.T @ nominal.C
     assert np.allclose(lhs, blk.L @ blk.U, rtol=1e-9, atol=1e-9 * np.abs(lhs).max())
     assert np.allclose(blk.G, blk.U @ nominal.B)
-
-
-def test_the_stacked_constraint_columns_are_the_per_pole_ones(nominal):
-    bank = ObserverBank.of([modal_observer(nominal, [-700.0, complex(-3000, 4000)])])
-    poles = [-300.0, complex(-900.0, 1200.0), -5000.0]
-    for p, w in zip(poles, _constraint_vectors(nominal, poles, bank), strict=True):
-        np.testing.assert_allclose(w, constraint_vector(nominal, p, bank), rtol=1e-12, atol=0)
-    # an invalid pole anywhere: the per-pole error, naming it
-    with pytest.raises(SpecError, match="equals an observer pole"):
-        _constraint_vectors(nominal, [-300.0, -700.0], bank)
-    with pytest.raises(SpecError, match="not in the open left half plane"):
-        _constraint_vectors(nominal, [-300.0, 10.0], bank)
 
 
 def test_paper_first_synthesis_assigns_its_four_poles(nominal):

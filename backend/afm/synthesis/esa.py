@@ -117,15 +117,12 @@ def modal_observer(model: PlantModel, poles: Sequence[complex]) -> ObserverBlock
         if _near_any(p, plant_poles):
             raise SpecError(f"observer pole {p.real:g}{p.imag:+g}j equals a plant pole of {model.label()}")
     n = model.n_states
-    if not ps:
-        return ObserverBlock((), np.zeros((0, n)), np.zeros((0, 0)), np.zeros((0, 1)), np.zeros((0, 1)), model.index)
     Us, Ls, Ts = [], [], []
     eye = np.eye(n)
     At = model.A.T
     c = model.C[0].astype(complex)
-    # one stacked solve for every pole (the search asks for thousands of observers): the same LAPACK solve per pole
-    rows = np.linalg.solve(np.stack([p * eye - At for p in ps]), np.broadcast_to(c, (len(ps), n))[..., None])
-    for p, u in zip(ps, rows[..., 0], strict=True):
+    for p in ps:
+        u = np.linalg.solve(p * eye - At, c)
         if p.imag == 0:
             Us.append(u.real[None, :])
             Ls.append(np.array([[p.real]]))
@@ -134,6 +131,8 @@ def modal_observer(model: PlantModel, poles: Sequence[complex]) -> ObserverBlock
             Us.append(np.vstack([u.real, u.imag]))
             Ls.append(np.array([[p.real, -p.imag], [p.imag, p.real]]))
             Ts.append(np.array([[1.0], [0.0]]))
+    if not ps:
+        return ObserverBlock((), np.zeros((0, n)), np.zeros((0, 0)), np.zeros((0, 1)), np.zeros((0, 1)), model.index)
     U = np.vstack(Us)
     return ObserverBlock(tuple(ps), U, _block_diag(Ls), np.vstack(Ts), U @ model.B, model.index)
 
@@ -219,35 +218,6 @@ def constraint_vector(model: PlantModel, lam: complex, bank: ObserverBank) -> np
     return np.concatenate([[y], gamma, [xi]])
 
 
-def _constraint_vectors(model: PlantModel, lams: Sequence[complex], bank: ObserverBank) -> list[np.ndarray]:
-    """:func:`constraint_vector` of every pole in ``lams``, its two solves stacked over the poles.
-
-    The same LAPACK solve per pole as one call each, and the same expressions around it: the columns are
-    identical to :func:`constraint_vector`'s, whose per-pole loop runs instead when any pole is invalid (it
-    raises the same error, naming the first bad pole).
-    """
-    try:
-        for lam in lams:
-            _as_pole(lam)
-            if bank.n_states and _near_any(lam, bank.poles()):
-                raise SpecError("an assigned pole equals an observer pole")
-        n, no = model.n_states, bank.n_states
-        b = model.B[:, 0].astype(complex)
-        nus = np.linalg.solve(
-            np.stack([lam * np.eye(n) - model.A for lam in lams]), np.broadcast_to(b, (len(lams), n))[..., None]
-        )[..., 0]
-    except (SpecError, np.linalg.LinAlgError):
-        return [constraint_vector(model, lam, bank) for lam in lams]
-    ys = [model.C[0] @ nu for nu in nus]
-    xis = [-(model.C[0] @ nu) / lam for nu, lam in zip(nus, lams, strict=True)]
-    if no:
-        rhs = np.stack([bank.G[:, 0] - bank.To[:, 0] * y for y in ys])[..., None]
-        gammas = np.linalg.solve(np.stack([lam * np.eye(no) - bank.Lo for lam in lams]), rhs)[..., 0]
-    else:
-        gammas = [np.zeros(0, dtype=complex)] * len(lams)
-    return [np.concatenate([[y], g, [xi]]) for y, g, xi in zip(ys, gammas, xis, strict=True)]
-
-
 @dataclass(frozen=True)
 class GainSolution:
     """Result of the stacked gain solve ``K W = Omega`` (eq. 15)."""
@@ -304,8 +274,9 @@ def solve_gains(
     rhs: list[float] = []
     sources: list[tuple[complex, PlantModel, str]] = []  # what each column is, put in words when one is dropped
     for a in assignments:
-        poles = [complex(p) for p in a.poles]
-        for p, w in zip(poles, _constraint_vectors(a.model, poles, bank), strict=True):
+        for p in a.poles:
+            p = complex(p)
+            w = constraint_vector(a.model, p, bank)
             if p.imag != 0:
                 cols += [w.real, w.imag]
                 rhs += [1.0, 0.0]

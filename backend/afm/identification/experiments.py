@@ -93,7 +93,11 @@ def records_from_samples(
     paths = []
     for experiment, idx in (("dynamics", dyn), ("hysteresis", hys)):
         if idx.size == 0:
-            raise IdentificationError(f"the run has no {experiment} samples: the experiments did not complete")
+            seen = ", ".join(dict.fromkeys(at.astype(str))) or "none"
+            raise IdentificationError(
+                f"the run has no {experiment} samples: the experiments did not complete "
+                f"({time_s.size} samples, phases {seen})"
+            )
         if np.any(np.diff(idx) != (HYSTERESIS_DECIMATION if experiment == "hysteresis" else 1)):
             raise IdentificationError(f"the {experiment} samples are not contiguous: the run was interrupted")
         paths.append(

@@ -141,6 +141,8 @@ class OperatorUI:
         self.server = server
         self.backend = backend
         self.loop = loop
+        #: how often the tab holding control renews its lease: a third of the lease, once the backend said its length
+        self._lease_renewal_s = 5.0
         self.model = LoopModel(config.window_s, config.telemetry_rate_hz)
         self.commands = Commands(loop)
         configure_scene(server)
@@ -288,22 +290,21 @@ class OperatorUI:
         The renewal is queued like the tabs' own commands: after a "Release control" already queued, it
         finds the tab without its lease and does nothing (sent beside the release, it took the lease again).
         """
-        period = [5.0]
         while True:
-            await asyncio.sleep(period[0])
+            await asyncio.sleep(self._lease_renewal_s)
             holder = self.model.lease_holder
             for panels in list(self.tabs.values()):
                 if panels.tab.name == holder and panels.tab.session.logged_in:
                     self.commands.control(
-                        "Renew control", lambda s=panels.tab.session: self._renew(s, period),
+                        "Renew control", lambda s=panels.tab.session: self._renew(s),
                         lambda msg, who=holder: log.warning("lease renewal of %s: %s", who, msg),
                     )  # fmt: skip
 
-    async def _renew(self, session: Session, period: list[float]) -> None:
+    async def _renew(self, session: Session) -> None:
         if session.lease_id is None or not session.logged_in or self.model.lease_holder != session.name:
             return  # released (or taken away) since the renewal was queued
         info = await self.backend.take_control(session)
-        period[0] = max(1.0, info.duration_s / 3)
+        self._lease_renewal_s = max(1.0, info.duration_s / 3)  # a third of the lease the backend granted
 
     async def refresh_lists(self) -> None:
         """Recorded sweeps and stored designs: on demand (events, new tabs) and every few seconds."""

@@ -309,7 +309,9 @@ class SimTarget(EventSource):
 
         self._call(lambda: self._start_retract("interrupted", f"interrupted by a retract ({origin})", origin=origin))
 
-    def _start_retract(self, sweep_state: str, message: str, *, origin: str | None = None, supervisor=None) -> None:
+    def _start_retract(
+        self, sweep_state: str, message: str, *, origin: str | None = None, supervisor: Supervisor | None = None
+    ) -> None:
         """End any sweep, then the retract sequence: the operator's (``origin`` given), else a fault's."""
         self._sweep_end(sweep_state, message)
         if supervisor is not None:

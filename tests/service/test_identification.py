@@ -58,7 +58,9 @@ def test_the_experiments_run_identify_the_stage_and_say_so_in_the_events(op):
     assert a.actuators[0].name == "Z stage"
     assert abs(a.actuators[0].fundamental_hz / bundled.actuators[2].fundamental_hz - 1) < 0.03, a.actuators
     assert abs(a.modes[1].frequency_ratio / bundled.modes[1].frequency_ratio - 1) < 0.03, a.modes
-    assert 4.0 < st["instrument_s"] < 6.0 and st["summary"][0].startswith("Z stage: fundamental")
+    # the plan's fixed 3.5 s, and its clearance: 1.2-2.7 s in seeded runs (python -m afm.studies.clearance), the
+    # crash guard slowing the tip where the probe begins to feel the sample, its time limit 5 s
+    assert 4.5 < st["instrument_s"] < 3.5 + 5.0 and st["summary"][0].startswith("Z stage: fundamental")
     assert wait_loop(op, lambda s: s["mode"] == "retracted", 10)["mode"] == "retracted"
     kinds = [e["kind"] for e in op.get("/api/events", params={"limit": 200}).json()["events"]]
     assert "identification" in kinds and "identification_done" in kinds, kinds

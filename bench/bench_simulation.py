@@ -5,6 +5,10 @@ cost against the arithmetic lower bound of the state update.
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import control
 import numpy as np
 from common import timed, write
@@ -16,14 +20,31 @@ from afm.protocols.runs import run_protocol
 from afm.simulation.config import load_sim_config
 from afm.simulation.engine import Simulator
 
+#: a large matrix product timed in a child whose BLAS runs one thread (the product's peak on one core)
+_ONE_CORE_PRODUCT = """
+import time, numpy as np
+n = 768
+a, b = np.random.default_rng(0).standard_normal((2, n, n))
+a @ b
+best = float("inf")
+for _ in range(5):
+    t = time.perf_counter(); a @ b; best = min(best, time.perf_counter() - t)
+print(n**3 / best)
+"""
+
 
 def fma_rate() -> float:
-    """Peak multiply-adds per second of one core (a large matrix product), the unit of the bound."""
-    n = 768
-    a, b = np.random.default_rng(0).standard_normal((2, n, n))
-    a @ b
-    t = timed(lambda: a @ b, repeat=5)["min_s"]
-    return n**3 / t
+    """Peak multiply-adds per second of one core (a large matrix product), the unit of the bound.
+
+    Timed in a child process started with one BLAS thread: here BLAS spreads a product over every
+    core (3.86e10 against 2.05e10 multiply-adds per second on the 2-core VM, 2026-12-22), which
+    would halve the bound of a loop that runs on one.
+    """
+    one = {k: "1" for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    out = subprocess.run(
+        [sys.executable, "-c", _ONE_CORE_PRODUCT], env={**os.environ, **one}, capture_output=True, text=True, check=True
+    )
+    return float(out.stdout)
 
 
 def state_update_macs(sim: Simulator) -> int:
@@ -107,6 +128,5 @@ def main(quick: bool = False) -> dict:
 
 if __name__ == "__main__":
     import json
-    import sys
 
     print(json.dumps(main(quick="--quick" in sys.argv), indent=1))

@@ -1,7 +1,9 @@
 """``afm dashboard``: the whole product on one machine: the service on the simulated AFM and the UI.
 
 Two processes, as in production (the UI never shares the service's
-process): ``afm serve`` first, then, once it answers, the UI pointed at it.
+process): ``afm serve --loop-process`` first (the simulated instrument in a
+process of its own, its child: its loop out of reach of the service's
+clients), then, once it answers, the UI pointed at it.
 The UI reads the service's operator token only to print a one-time login
 link: the first browser tab opening it is logged in as operator, and the
 link is then spent. Every other tab watches until it logs in with the
@@ -29,6 +31,11 @@ def register(sub) -> None:
     p.add_argument("--port", type=_port, default=8000, help="port of the service (default 8000)")
     p.add_argument("--ui-port", type=_port, default=8080, help="port of the UI (default 8080)")
     p.add_argument("--data", type=Path, metavar="DIR", help="data folder (default $AFM_DATA_DIR or ~/.local/share/afm)")
+    p.add_argument(
+        "--loop-in-service",
+        action="store_true",
+        help="run the simulated instrument inside the service's process (default: a process of its own)",
+    )
     p.set_defaults(run=run_dashboard_cmd)
 
 
@@ -51,8 +58,9 @@ def run_dashboard_cmd(args) -> int:
     from afm.service.settings import Settings
 
     data = Settings.from_env(port=args.port, data_dir=args.data).data_dir
+    where = [] if args.loop_in_service else ["--loop-process"]
     serve = start_child(
-        [sys.executable, "-m", "afm.cli", "serve", "--port", str(args.port), "--data", str(data)],
+        [sys.executable, "-m", "afm.cli", "serve", "--port", str(args.port), "--data", str(data), *where],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,

@@ -169,7 +169,7 @@ def wait_loop(client: httpx.Client, until, timeout_s: float = 60.0) -> dict:
         st = client.get("/api/loop").json()
         if until(st):
             return st
-        assert time.monotonic() < deadline, f"loop still {st['mode']} / {st['phase']}"
+        assert time.monotonic() < deadline, f"loop still {st.get('mode')} / {st.get('phase')}: {st}"
         time.sleep(0.1)
 
 

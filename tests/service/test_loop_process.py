@@ -6,6 +6,8 @@ misses with 1 to 200 telemetry clients), not a test: a test may not depend on th
 
 from __future__ import annotations
 
+import os
+import signal
 import time
 
 import httpx
@@ -39,6 +41,35 @@ def test_a_loop_process_lands_retracts_and_ends_with_the_service(tmp_path):
     while alive(emulators[0]):  # the kernel ends it with its parent (PR_SET_PDEATHSIG)
         assert time.monotonic() < deadline, "the loop's process outlived the service"
         time.sleep(0.1)
+
+
+def test_a_loop_process_that_dies_is_started_again_and_the_instrument_comes_back_retracted(tmp_path):
+    with serve_cli(tmp_path, "--loop-process") as svc:
+        op = svc.client()
+        wait_loop(op, lambda s: s.get("target_online") and s["mode"] == "retracted", 60)  # 503 while offline
+        op.post("/api/loop/land", json={}).raise_for_status()
+        wait_loop(op, lambda s: s["mode"] == "in_contact_region", 90)
+        (first,) = [pid for pid, cmd in children(svc.process.pid) if "target-emulator" in cmd]
+        os.kill(first, signal.SIGKILL)  # the instrument's process crashes, the tip in the force region
+        deadline = time.monotonic() + 20
+        while alive(first):
+            assert time.monotonic() < deadline, "the killed loop process is still there"
+            time.sleep(0.05)
+        r = op.post("/api/loop/retract", json={"reason": "test: the instrument went away"})
+        assert r.status_code == 200 and r.json()["accepted"], r.text  # the retract answers, even now
+        st = wait_loop(op, lambda s: s.get("target_online"), 60)
+        assert st["mode"] == "retracted" and not st["contact_detected"], st  # started over, the tip retracted
+        (second,) = [pid for pid, cmd in children(svc.process.pid) if "target-emulator" in cmd]
+        assert second != first
+        events = op.get("/api/events", params={"limit": 50}).json()["events"]
+        assert any(
+            e["kind"] == "target_offline" and "the simulated loop's process ended (killed by SIGKILL)" in e["message"]
+            for e in events
+        ), events
+        op.post("/api/loop/land", json={}).raise_for_status()  # the design was installed on the new one
+        wait_loop(op, lambda s: s["mode"] == "in_contact_region", 90)
+        op.post("/api/loop/retract", json={"reason": "test: end"}).raise_for_status()
+        wait_loop(op, lambda s: s["mode"] == "retracted", 30)
 
 
 def test_a_loop_process_is_for_the_simulated_target_only(tmp_path):

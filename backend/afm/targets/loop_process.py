@@ -13,14 +13,20 @@ same 200 clients (``python bench/bench_service.py --scaling-process``, README
 most of them when the hypervisor takes the CPU away, ``--steal``).
 The service reaches it as any target, through :class:`RemoteTarget`: the
 same retract, watchdog, upload and telemetry paths as a real-time board.
+A child that ends by itself (a crash, a kill) is started again on its port,
+where the link reconnects and installs the design: the simulated instrument
+starts over, its tip retracted, and the event log says why it went offline.
 """
 
 from __future__ import annotations
 
+import logging
 import re
 import select
+import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -31,11 +37,18 @@ from afm_shared.schemas import DesignDocument
 
 #: how long the child may take to import, bind and announce its address
 START_TIMEOUT_S = 60.0
+#: waits before starting an ended child again (s): at once, then longer for each end in a row that came
+#: within STABLE_S of its start (a child that cannot run must not be started in a tight loop)
+RESTART_BACKOFF_S = (0.0, 1.0, 5.0, 30.0)
+STABLE_S = 60.0
+log = logging.getLogger(__name__)
 _READY = re.compile(r"listening on tcp://(?:\[(?P<ip6>[^\]]+)\]|(?P<host>[^:\s]+)):(?P<port>\d+)")
 
 
-def start_emulator_child(sim_file: Path | None = None, speed: float = 1.0) -> tuple[subprocess.Popen, str, int]:
-    """Start ``afm target-emulator`` on a free loopback port; returns the process and where it listens.
+def start_emulator_child(
+    sim_file: Path | None = None, speed: float = 1.0, port: int = 0
+) -> tuple[subprocess.Popen, str, int]:
+    """Start ``afm target-emulator`` on a loopback port (0: a free one); returns the process and where it listens.
 
     The child ends with this process (:func:`afm.children.start_child`).
 
@@ -44,7 +57,7 @@ def start_emulator_child(sim_file: Path | None = None, speed: float = 1.0) -> tu
     AFMError
         The child exited, or announced no address within :data:`START_TIMEOUT_S`.
     """
-    args = [sys.executable, "-m", "afm.cli", "target-emulator", "--host", "127.0.0.1", "--port", "0", "--quiet"]
+    args = [sys.executable, "-m", "afm.cli", "target-emulator", "--host", "127.0.0.1", "--port", str(port), "--quiet"]
     if sim_file is not None:
         args += ["--sim", str(sim_file)]
     if speed != 1:
@@ -81,13 +94,23 @@ class LoopProcessTarget(RemoteTarget):
     """
 
     def __init__(self, design: DesignDocument, design_id: str, *, sim_file: Path | None = None, speed: float = 1.0):
+        self._sim_file, self._speed = sim_file, speed
         self.child, host, port = start_emulator_child(sim_file, speed)
         super().__init__(host, port, design, design_id)
+        #: how many times the child was started again after it ended by itself
+        self.restarts = 0
+        self._keeper: threading.Thread | None = None
+
+    def start(self) -> None:
+        super().start()
+        if self._keeper is None:
+            self._keeper = threading.Thread(target=self._keep_child, name="afm-loop-process", daemon=True)
+            self._keeper.start()
 
     def stop(self) -> None:
         """Leave the emulator in order (it retracts the tip), then end its process."""
         try:
-            super().stop()
+            super().stop()  # sets the stop event first: the keeper lets the child go
         finally:
             self.child.terminate()
             try:
@@ -95,3 +118,44 @@ class LoopProcessTarget(RemoteTarget):
             except subprocess.TimeoutExpired:
                 self.child.kill()
                 self.child.wait()
+
+    def _keep_child(self) -> None:
+        """Start the child again, on its port, whenever it ends without :meth:`stop` (the link then reconnects)."""
+        quick = 0  # ends in a row, each soon after its start: the next start waits longer
+        while not self._stop.is_set():
+            born = time.monotonic()
+            code = self.child.wait()
+            if self._stop.is_set():
+                return
+            quick = quick + 1 if time.monotonic() - born < STABLE_S else 0
+            self._emit(
+                "target_offline",
+                f"the simulated loop's process ended ({_how(code)}): starting it again; the simulated instrument "
+                "starts over, its tip retracted",
+                {"exit_status": code},
+            )
+            child = None
+            while child is None:
+                if self._stop.wait(RESTART_BACKOFF_S[min(quick, len(RESTART_BACKOFF_S) - 1)]):
+                    return
+                try:
+                    child = start_emulator_child(self._sim_file, self._speed, self._port)[0]
+                except AFMError as exc:
+                    quick += 1
+                    self.last_error = f"the simulated loop's process did not start again: {exc}"
+                    log.warning("%s", self.last_error)
+            self.child = child
+            self.restarts += 1
+            if self._stop.is_set():  # stopped while it started: stop() may have ended the previous one only
+                child.terminate()
+                return
+
+
+def _how(code: int) -> str:
+    """A child's end in words: ``killed by SIGKILL``, ``exit status 3``."""
+    if code >= 0:
+        return f"exit status {code}"
+    try:
+        return f"killed by {signal.Signals(-code).name}"
+    except ValueError:
+        return f"killed by signal {-code}"

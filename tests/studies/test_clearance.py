@@ -14,7 +14,7 @@ from afm.design.document import load_design
 from afm.identification.experiments import PLAN
 from afm.protocols.plan import load_protocol
 from afm.simulation.config import load_sim_config
-from afm.studies.clearance import CLEARANCE_PHASE, run_once, with_hold
+from afm.studies.clearance import CLEARANCE_PHASE, run_once, too_close_exit, with_hold
 
 pytestmark = pytest.mark.slow
 
@@ -25,9 +25,7 @@ SLOWEST_SEED = 165
 
 
 def too_close_hold_s(plan) -> float:
-    (hold,) = [e.when.hold_s for ph in plan.phases if ph.name == CLEARANCE_PHASE for e in ph.exits
-               if e.when.signal == "delta_f_hz"]  # fmt: skip
-    return hold
+    return too_close_exit(plan).when.hold_s
 
 
 @pytest.mark.parametrize("seed", NOISIEST_SEEDS)

@@ -32,7 +32,7 @@ import numpy as np
 
 from afm.design.document import load_design
 from afm.identification.experiments import PLAN, TOO_CLOSE_PHASE
-from afm.protocols.plan import Protocol, load_protocol
+from afm.protocols.plan import ExitRule, Protocol, load_protocol
 from afm.protocols.supervisor import Supervisor
 from afm.simulation import kernel as kn
 from afm.simulation.config import SimConfig, load_sim_config
@@ -42,6 +42,12 @@ from afm_shared.schemas import DesignDocument
 #: the loop idles ``(seed % 7) x`` this long before each run (s): runs start at other drift phases
 IDLE_STEP_S = 3.1
 CLEARANCE_PHASE = "clearance"
+
+
+def too_close_exit(plan: Protocol) -> ExitRule:
+    """The clearance's Delta-f exit: the rule that says the sample is within the range."""
+    (rule,) = [e for ph in plan.phases if ph.name == CLEARANCE_PHASE for e in ph.exits if e.when.signal == "delta_f_hz"]
+    return rule
 
 
 def with_hold(plan: Protocol, hold_s: float) -> Protocol:
@@ -82,8 +88,7 @@ def run_once(design: DesignDocument, config: SimConfig, plan: Protocol, seed: in
     names = run.phase_names
     seen = [names[i] for i in dict.fromkeys(phase.tolist()) if i < len(names)]
     c = phase == names.index(CLEARANCE_PHASE)
-    level = next(e.when.value for ph in plan.phases if ph.name == CLEARANCE_PHASE for e in ph.exits
-                 if e.when.signal == "delta_f_hz")  # fmt: skip
+    level = too_close_exit(plan).when.value
     return {
         "seed": seed,
         "after_clearance": seen[seen.index(CLEARANCE_PHASE) + 1] if seen[-1] != CLEARANCE_PHASE else None,

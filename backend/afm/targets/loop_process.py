@@ -97,8 +97,6 @@ class LoopProcessTarget(RemoteTarget):
         self._sim_file, self._speed = sim_file, speed
         self.child, host, port = start_emulator_child(sim_file, speed)
         super().__init__(host, port, design, design_id)
-        #: how many times the child was started again after it ended by itself
-        self.restarts = 0
         self._keeper: threading.Thread | None = None
 
     def start(self) -> None:
@@ -145,7 +143,6 @@ class LoopProcessTarget(RemoteTarget):
                     self.last_error = f"the simulated loop's process did not start again: {exc}"
                     log.warning("%s", self.last_error)
             self.child = child
-            self.restarts += 1
             if self._stop.is_set():  # stopped while it started: stop() may have ended the previous one only
                 child.terminate()
                 return

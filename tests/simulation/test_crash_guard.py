@@ -194,6 +194,8 @@ def test_a_live_like_landing_reports_how_close_its_estimate_came_to_the_trip(pap
     # the landing's estimate went beyond the contact threshold (it trails the true curve less than the measurement)
     # and stayed short of the trip level
     assert g.guard_hz < run["delta_f_estimate_min_hz"] < g.threshold_hz
+    # the force was detected before the threshold, in the curve's far tail (the noise spreads it: 78-162 nm in 40)
+    assert g.threshold_gap_m < run["detection_gap_m"] < 3 * g.detection_gap_m, run
     counted = false_trips([run], [run["delta_f_estimate_min_hz"] + 1e-3, g.guard_hz], g.guard_hz, 0.03)
     assert [lv["reached"] for lv in counted["levels"]] == [1, 0]
 

@@ -12,9 +12,14 @@ landing's deepest estimate less its drift allowance
 those beyond a level gives the false-trip rate a guard at that level would
 have had, for any level, from one set of landings.
 
+It also records where each landing detected the force (the gap at its
+``contact_detected`` event): the probe's noise spreads it around the
+curve's detection gap.
+
 Usage::
 
     python -m afm.studies.landings --n 2000 --seed 5000
+    python -m afm.studies.landings --n 40 --seed 0 --protocol protocol-ii
 """
 
 from __future__ import annotations
@@ -37,20 +42,38 @@ from afm_shared.schemas import DesignDocument
 IDLE_STEP_S = 3.1
 
 
-def land_once(design: DesignDocument, config: SimConfig, seed: int) -> dict:
-    """One live-like Protocol III landing (idle, then land from retracted); its end and deepest estimate."""
+def land_once(design: DesignDocument, config: SimConfig, seed: int, protocol: str = "protocol-iii") -> dict:
+    """One live-like landing (idle, then land from retracted); its end, deepest estimate and detection gap."""
     sim = Simulator(design, None, config.model_copy(update={"seed": seed}))
     sim.advance(round((seed % 7) * IDLE_STEP_S / sim.dt) + 10)
     sim.reset_min_gap()
-    sup = Supervisor(sim, load_protocol("protocol-iii"), stop_before_force=True, keep_records=False)
-    sup.run(400.0)
+    sup = Supervisor(sim, load_protocol(protocol), stop_before_force=True, keep_records=False)
+    run = sup.run(400.0)
+    detected = [e["detail"]["sim_gap_m"] for e in run.events if e["kind"] == "contact_detected"]
     return {
         "seed": seed,
         "state": sup.state,
         "trip": sim.trip,
         "min_gap_m": sim.min_gap_m,
         "delta_f_estimate_min_hz": sim.delta_f_estimate_min_hz,
+        "detection_gap_m": detected[0] if detected else None,
     }
+
+
+def detection_spread(landings: Sequence[dict], curve_detection_gap_m: float) -> dict:
+    """Where the landings detected the force, against the gap where the curve reaches the detection level.
+
+    Examples
+    --------
+    >>> detection_spread([{"detection_gap_m": g} for g in (100e-9, 120e-9, None)], 108e-9)["detected"]
+    2
+    """
+    gaps = np.array([r["detection_gap_m"] for r in landings if r["detection_gap_m"] is not None])
+    out = {"n": len(landings), "detected": int(gaps.size), "curve_detection_gap_m": curve_detection_gap_m}
+    if gaps.size:
+        out |= {"min_m": float(gaps.min()), "median_m": float(np.median(gaps)), "max_m": float(gaps.max()),
+                "farther_than_1p2_curve_gap": int((gaps > 1.2 * curve_detection_gap_m).sum())}  # fmt: skip
+    return out
 
 
 def false_trips(landings: Sequence[dict], levels_hz: Sequence[float], guard_hz: float, noise_hz: float) -> dict:
@@ -92,6 +115,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     ap.add_argument("--n", type=int, default=2000, help="number of landings")
     ap.add_argument("--seed", type=int, default=5000, help="seed of the first landing (one seed per landing)")
     ap.add_argument("--threads", type=int, default=2, help="landings run side by side (the loop releases the GIL)")
+    ap.add_argument("--protocol", choices=("protocol-iii", "protocol-ii"), default="protocol-iii",
+                    help="the landing's plan (default protocol-iii)")  # fmt: skip
     a = ap.parse_args(argv)
     if a.n < 1 or a.threads < 1:
         ap.error("--n and --threads must be at least 1")
@@ -99,12 +124,13 @@ def main(argv: Sequence[str] | None = None) -> dict:
     sim = Simulator(design, config=config)
     g = sim.guard
     with ThreadPoolExecutor(a.threads) as ex:
-        landings = list(ex.map(lambda s: land_once(design, config, s), range(a.seed, a.seed + a.n)))
+        landings = list(ex.map(lambda s: land_once(design, config, s, a.protocol), range(a.seed, a.seed + a.n)))
     sigma = g.estimator.noise_hz
     levels = [g.threshold_hz - k * sigma for k in (4.0, 4.5, 5.0)] + [g.guard_hz]
     out = false_trips(landings, levels, g.guard_hz, sigma)
     for row in out["levels"]:
         row["sigmas_beyond_threshold"] = round((g.threshold_hz - row["level_hz"]) / sigma, 2)
+    out["detection"] = detection_spread(landings, g.detection_gap_m)
     print(json.dumps(out, indent=1))
     return out
 

@@ -57,19 +57,27 @@ def test_a_loop_process_that_dies_is_started_again_and_the_instrument_comes_back
             time.sleep(0.05)
         r = op.post("/api/loop/retract", json={"reason": "test: the instrument went away"})
         assert r.status_code == 200 and r.json()["accepted"], r.text  # the retract answers, even now
-        st = wait_loop(op, lambda s: s.get("target_online"), 60)
-        assert st["mode"] == "retracted" and not st["contact_detected"], st  # started over, the tip retracted
+        # back: the event log says the process ended, then online again (the state until the link notices the
+        # end is the old process's last one, so the log, not the state, says when the new one answers)
+        deadline = time.monotonic() + 60
+        while not online_again_after_the_kill(op):
+            assert time.monotonic() < deadline, op.get("/api/events", params={"limit": 50}).json()
+            time.sleep(0.1)
+        st = op.get("/api/loop").json()
+        assert st["target_online"] and st["mode"] == "retracted" and not st["contact_detected"], st  # started over
         (second,) = [pid for pid, cmd in children(svc.process.pid) if "target-emulator" in cmd]
         assert second != first
-        events = op.get("/api/events", params={"limit": 50}).json()["events"]
-        assert any(
-            e["kind"] == "target_offline" and "the simulated loop's process ended (killed by SIGKILL)" in e["message"]
-            for e in events
-        ), events
         op.post("/api/loop/land", json={}).raise_for_status()  # the design was installed on the new one
         wait_loop(op, lambda s: s["mode"] == "in_contact_region", 90)
         op.post("/api/loop/retract", json={"reason": "test: end"}).raise_for_status()
         wait_loop(op, lambda s: s["mode"] == "retracted", 30)
+
+
+def online_again_after_the_kill(op: httpx.Client) -> bool:
+    events = op.get("/api/events", params={"limit": 50}).json()["events"]  # newest first
+    said = "the simulated loop's process ended (killed by SIGKILL)"
+    ended = [e["event_id"] for e in events if e["kind"] == "target_offline" and said in e["message"]]
+    return bool(ended) and any(e["kind"] == "target_online" and e["event_id"] > ended[0] for e in events)
 
 
 def test_a_loop_process_is_for_the_simulated_target_only(tmp_path):

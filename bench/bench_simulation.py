@@ -13,6 +13,7 @@ import control
 import numpy as np
 from common import timed, write
 
+from afm.blas_threads import THREAD_VARIABLES
 from afm.design import controller_from_doc, load_design, model_from_doc, models_from_doc
 from afm.model.controller import closed_loop
 from afm.protocols import load_protocol
@@ -40,7 +41,7 @@ def fma_rate() -> float:
     core (3.86e10 against 2.05e10 multiply-adds per second on the 2-core VM, 2026-12-22), which
     would halve the bound of a loop that runs on one.
     """
-    one = {k: "1" for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    one = dict.fromkeys(THREAD_VARIABLES, "1")  # whatever this process's environment says
     out = subprocess.run(
         [sys.executable, "-c", _ONE_CORE_PRODUCT], env={**os.environ, **one}, capture_output=True, text=True, check=True
     )

@@ -14,7 +14,7 @@ from afm.design.document import load_design
 from afm.identification.experiments import PLAN
 from afm.protocols.plan import load_protocol
 from afm.simulation.config import load_sim_config
-from afm.studies.clearance import CLEARANCE_PHASE, run_once, too_close_exit, with_hold
+from afm.studies.clearance import clearance_exit, run_once, with_hold
 
 pytestmark = pytest.mark.slow
 
@@ -25,7 +25,7 @@ SLOWEST_SEED = 165
 
 
 def too_close_hold_s(plan) -> float:
-    return too_close_exit(plan).when.hold_s
+    return clearance_exit(plan).when.hold_s
 
 
 @pytest.mark.parametrize("seed", NOISIEST_SEEDS)
@@ -39,8 +39,7 @@ def test_noise_alone_stays_below_the_detection_level_for_far_less_than_the_plans
 def test_the_slowest_clearance_completes_well_within_its_time_limit():
     plan = load_protocol(PLAN)
     run = run_once(load_design(), load_sim_config(), plan, SLOWEST_SEED)
-    (limit,) = [e.when.value for ph in plan.phases if ph.name == CLEARANCE_PHASE for e in ph.exits
-                if e.when.signal == "time_in_phase_s"]  # fmt: skip
+    limit = clearance_exit(plan, "time_in_phase_s").when.value
     assert run["after_clearance"] == "to-offset" and run["clearance_s"] < 0.7 * limit, run
     assert run["closest_gap_m"] > 150e-9, run  # the range's top stays 200 nm from the sample
 

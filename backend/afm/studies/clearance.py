@@ -44,9 +44,9 @@ IDLE_STEP_S = 3.1
 CLEARANCE_PHASE = "clearance"
 
 
-def too_close_exit(plan: Protocol) -> ExitRule:
-    """The clearance's Delta-f exit: the rule that says the sample is within the range."""
-    (rule,) = [e for ph in plan.phases if ph.name == CLEARANCE_PHASE for e in ph.exits if e.when.signal == "delta_f_hz"]
+def clearance_exit(plan: Protocol, signal: str = "delta_f_hz") -> ExitRule:
+    """The clearance's exit on ``signal``: on ``delta_f_hz`` the too-close rule, on ``time_in_phase_s`` its limit."""
+    (rule,) = [e for ph in plan.phases if ph.name == CLEARANCE_PHASE for e in ph.exits if e.when.signal == signal]
     return rule
 
 
@@ -88,7 +88,7 @@ def run_once(design: DesignDocument, config: SimConfig, plan: Protocol, seed: in
     names = run.phase_names
     seen = [names[i] for i in dict.fromkeys(phase.tolist()) if i < len(names)]
     c = phase == names.index(CLEARANCE_PHASE)
-    level = too_close_exit(plan).when.value
+    level = clearance_exit(plan).when.value
     return {
         "seed": seed,
         "after_clearance": seen[seen.index(CLEARANCE_PHASE) + 1] if seen[-1] != CLEARANCE_PHASE else None,

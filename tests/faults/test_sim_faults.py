@@ -248,11 +248,13 @@ def test_a_dust_particle_during_the_landing_reaches_the_contact_threshold_early(
 
 def test_a_detection_the_characterisation_cannot_confirm_is_retried_and_the_tip_lands(paper_design, sim_config,
                                                                                      marks):  # fmt: skip
-    """A particle of 300 nm under the approaching tip (gone 0.3 s after it is felt) makes Protocol III detect 300 nm
+    """A particle of 300 nm under the approaching tip (gone 0.3 s after it is detected) makes Protocol III detect 300 nm
     before the sample, farther than its growing sine reaches (detection + 200 nm); the same happens when noise on the
     electrostatic tail crosses the detection threshold early. The plan withdraws under controller 1 and extends again,
-    without a coarse step: the tip lands on the real sample, and the PID is tuned on the second characterisation."""
-    config = with_faults(sim_config, {"kind": "dust_particle", "start_s": 0.3, "duration_s": 1.4, "magnitude": 300e-9})
+    without a coarse step: the tip lands on the real sample, and the PID is tuned on the second characterisation.
+    The particle stays 2 s: the crash guard slows the tip to 61 nm/s where it is first felt (1.4 s), and the plan's
+    detection (-0.1 Hz held 50 ms) comes 0.6 s later, 45 nm further; one gone by 1.7 s is never detected."""
+    config = with_faults(sim_config, {"kind": "dust_particle", "start_s": 0.3, "duration_s": 2.0, "magnitude": 300e-9})
     res, _ = run_protocol(paper_design, protocol_iii_from(1e-6), None, config)
     kinds = [e["kind"] for e in res.events if e["kind"] not in ("protocol_phase", "switch")]
     assert res.state == "done", res.message

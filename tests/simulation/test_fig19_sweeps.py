@@ -182,15 +182,17 @@ def test_fig19_sweeps_span_the_range_and_reach_the_threshold_without_touching(fi
 
 @pytest.mark.slow
 def test_fig19_hysteresis_in_sigmas_at_5_rad_s_and_not_at_0_5(fig19):
-    """Measured on seeds 2 and 3 (and 1): 1 um 4.4-5.6 sigma at 5 rad/s, 0.65-0.87 at 0.5; 200 nm 2.1-3.8 / 0.7-1.0;
-    150 nm 2.0-3.1 / 0.4-0.9. Only the 1 um range reaches 4 sigma with the 17.5 ms PLL lag (the next test)."""
+    """Measured on seeds 2 and 3 (and 1): 1 um 3.9-4.8 sigma at 5 rad/s, 0.65-0.87 at 0.5; 200 nm 2.1-3.8 / 0.7-1.0;
+    150 nm 2.0-3.1 / 0.4-0.9. Only the 1 um range reaches 3 sigma with the 17.5 ms PLL lag (the next test): over
+    seeds 1-10 its separation is 3.6-5.1 sigma (3.6-5.6 with the landing's former 5-ms detection hold), so a
+    bound of 4 held for a few seeds only."""
     for seed in SEEDS:
         by = _by(fig19[seed]["doc"])
         for r in (1000, 200, 150):
             fast, slow = by[(5.0, r)]["separation_sigma"], by[(0.5, r)]["separation_sigma"]
             assert slow < 1.5, (seed, r, slow)  # within the noise at 0.5 rad/s
             assert fast > slow, (seed, r, fast, slow)
-            assert fast >= (4.0 if r == 1000 else 1.5), (seed, r, fast)
+            assert fast >= (3.0 if r == 1000 else 1.5), (seed, r, fast)
 
 
 @pytest.mark.slow

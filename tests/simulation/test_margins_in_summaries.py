@@ -41,7 +41,9 @@ def test_a_run_summary_reports_the_margin_to_the_sample(landing, probe):
     assert s["touched"] is (s["margin_m"] < 0)
     # the true minimum comes from every sample, the record is decimated: never larger than the record's
     assert s["min_true_gap_m"] <= s["min_gap_m"] and s["min_gap_m"] - s["min_true_gap_m"] < 2e-9
-    assert 19e-9 < s["min_true_gap_m"] < 30e-9  # the landing stops near the -0.4 Hz threshold (23 nm)
+    # the landing stops near the -0.4 Hz threshold (28.7 nm): 300 live-like Protocol II landings stopped 24.3-32.3 nm
+    # from the sample, 18 of them beyond 30 nm (the noise met the threshold early)
+    assert 19e-9 < s["min_true_gap_m"] < 34e-9
     # controller 1 enters unexplored ground at the crash guard's speed (0.68 um/s): 0.9 um to detection
     assert s["detection_time_s"] is not None and 0.5 < s["detection_time_s"] < 3.0
     # without the simulator (a result alone), the record and the bundled probe give the same names

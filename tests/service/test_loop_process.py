@@ -57,8 +57,15 @@ def test_a_loop_process_that_dies_is_started_again_and_the_instrument_comes_back
             time.sleep(0.05)
         r = op.post("/api/loop/retract", json={"reason": "test: the instrument went away"})
         assert r.status_code == 200 and r.json()["accepted"], r.text  # the retract answers, even now
-        # back: the event log says the process ended, then online again (the state until the link notices the
-        # end is the old process's last one, so the log, not the state, says when the new one answers)
+        deadline = time.monotonic() + 20
+        while not ended_events(op):
+            assert time.monotonic() < deadline, op.get("/api/events", params={"limit": 50}).json()
+            time.sleep(0.05)
+        # said after the link was closed: from then on the loop is not the dead process's last state (offline: 503,
+        # or already the new process's: retracted)
+        r = op.get("/api/loop")
+        assert r.status_code == 503 or (r.status_code == 200 and r.json()["mode"] == "retracted"), r.text
+        # back: the event log says the process ended, then online again
         deadline = time.monotonic() + 60
         while not online_again_after_the_kill(op):
             assert time.monotonic() < deadline, op.get("/api/events", params={"limit": 50}).json()
@@ -73,10 +80,16 @@ def test_a_loop_process_that_dies_is_started_again_and_the_instrument_comes_back
         wait_loop(op, lambda s: s["mode"] == "retracted", 30)
 
 
+def ended_events(op: httpx.Client, events: list[dict] | None = None) -> list[int]:
+    """Ids of the events saying the loop's process was killed, newest first."""
+    events = events if events is not None else op.get("/api/events", params={"limit": 50}).json()["events"]
+    said = "the simulated loop's process ended (killed by SIGKILL)"
+    return [e["event_id"] for e in events if e["kind"] == "target_offline" and said in e["message"]]
+
+
 def online_again_after_the_kill(op: httpx.Client) -> bool:
     events = op.get("/api/events", params={"limit": 50}).json()["events"]  # newest first
-    said = "the simulated loop's process ended (killed by SIGKILL)"
-    ended = [e["event_id"] for e in events if e["kind"] == "target_offline" and said in e["message"]]
+    ended = ended_events(op, events)
     return bool(ended) and any(e["kind"] == "target_online" and e["event_id"] > ended[0] for e in events)
 
 

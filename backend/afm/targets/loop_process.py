@@ -126,9 +126,13 @@ class LoopProcessTarget(RemoteTarget):
             if self._stop.is_set():
                 return
             quick = quick + 1 if time.monotonic() - born < STABLE_S else 0
+            how = _how(code)
+            link = self._link
+            if link is not None:  # offline now: the link thread may still be reading what the process last sent
+                link.close(f"the simulated loop's process ended ({how})")
             self._emit(
                 "target_offline",
-                f"the simulated loop's process ended ({_how(code)}): starting it again; the simulated instrument "
+                f"the simulated loop's process ended ({how}): starting it again; the simulated instrument "
                 "starts over, its tip retracted",
                 {"exit_status": code},
             )

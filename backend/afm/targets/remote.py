@@ -308,14 +308,21 @@ class RemoteTarget(EventSource):
 
     @property
     def online(self) -> bool:
-        """Connected, the design answered for, and a state received on this connection."""
-        return self._online
+        """Connected, the design answered for, a state received on this connection, and the link not closed."""
+        with self._lock:
+            return self._is_online()
+
+    def _is_online(self) -> bool:
+        # a link closed by another thread (a stalled send, a child process seen ending) is offline at once, not
+        # when the link thread next wakes up and tears it down
+        link = self._link
+        return self._online and link is not None and link.alive
 
     # --- reading -----------------------------------------------------------------------------
     def state(self) -> LoopState:
         """The target's latest snapshot; while offline, the last one known with ``mode`` "offline"."""
         with self._lock:
-            st, online = self._snapshot, self._online
+            st, online = self._snapshot, self._is_online()
         return st if online else st.model_copy(update={"target_online": False, "mode": "offline"})
 
     def stats(self) -> LoopStats:

@@ -44,8 +44,9 @@ def test_a_run_summary_reports_the_margin_to_the_sample(landing, probe):
     # the landing stops near the -0.4 Hz threshold (28.7 nm): 300 live-like Protocol II landings stopped 24.3-32.3 nm
     # from the sample, 18 of them beyond 30 nm (the noise met the threshold early)
     assert 19e-9 < s["min_true_gap_m"] < 34e-9
-    # controller 1 enters unexplored ground at the crash guard's speed (0.68 um/s): 0.9 um to detection
-    assert s["detection_time_s"] is not None and 0.5 < s["detection_time_s"] < 3.0
+    # controller 1 enters unexplored ground at the crash guard's speed (0.68 um/s): 0.9 um to detection, then the
+    # final speed until the measured Delta-f holds -0.1 Hz 50 ms (90 grid models 1.42-4.03 s, 1000 random up to 4.45 s)
+    assert s["detection_time_s"] is not None and 0.5 < s["detection_time_s"] < 5.0
     # without the simulator (a result alone), the record and the bundled probe give the same names
     again = summarize(res)
     assert set(KEYS) <= set(again) and again["touch_gap_m"] == s["touch_gap_m"]

@@ -22,6 +22,7 @@ interlock) are not part of a protocol: they always hold.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from importlib import resources
 from pathlib import Path
 from typing import Literal, get_args
@@ -384,6 +385,33 @@ def migrate_protocol(raw: dict) -> dict:
             ph = {**ph, "mode": LEGACY_MODES[ph["name"]]}
         out.append(ph)
     return {**raw, "phases": out}
+
+
+def with_exit_hold(plan: Protocol, hold_s: float, selects: Callable[[Phase, ExitRule], bool]) -> Protocol:
+    """The plan with the hold of every exit that ``selects(phase, exit)`` set to ``hold_s`` (``inf``: never fires).
+
+    For studies of a rule's hold (``afm.studies.clearance``, ``afm.studies.landings``); the plan is not changed.
+
+    Examples
+    --------
+    >>> plan = load_protocol("protocol-ii")
+    >>> slow = with_exit_hold(plan, 0.2, lambda ph, e: e.event == "contact_detected")
+    >>> [e.when.hold_s for ph in slow.phases for e in ph.exits if e.event == "contact_detected"]
+    [0.2]
+    """
+    hold = {"hold_s": 1e9 if math.isinf(hold_s) else hold_s}  # longer than any plan runs
+    phases = [
+        ph.model_copy(
+            update={
+                "exits": [
+                    e.model_copy(update={"when": e.when.model_copy(update=hold)}) if selects(ph, e) else e
+                    for e in ph.exits
+                ]
+            }
+        )
+        for ph in plan.phases
+    ]
+    return plan.model_copy(update={"phases": phases})
 
 
 def parse_protocol(raw: object, source: str = "protocol") -> Protocol:

@@ -32,7 +32,7 @@ import numpy as np
 
 from afm.design.document import load_design
 from afm.identification.experiments import PLAN, TOO_CLOSE_PHASE
-from afm.protocols.plan import ExitRule, Protocol, load_protocol
+from afm.protocols.plan import ExitRule, Protocol, load_protocol, with_exit_hold
 from afm.protocols.supervisor import Supervisor
 from afm.simulation import kernel as kn
 from afm.simulation.config import SimConfig, load_sim_config
@@ -52,17 +52,7 @@ def clearance_exit(plan: Protocol, signal: str = "delta_f_hz") -> ExitRule:
 
 def with_hold(plan: Protocol, hold_s: float) -> Protocol:
     """The plan with the clearance's Delta-f exit held ``hold_s`` (``inf``: the exit never fires)."""
-    phases = []
-    for ph in plan.phases:
-        if ph.name == CLEARANCE_PHASE:
-            hold = {"hold_s": 1e9 if math.isinf(hold_s) else hold_s}  # longer than any plan runs
-            exits = [
-                e.model_copy(update={"when": e.when.model_copy(update=hold)}) if e.when.signal == "delta_f_hz" else e
-                for e in ph.exits
-            ]
-            ph = ph.model_copy(update={"exits": exits})
-        phases.append(ph)
-    return plan.model_copy(update={"phases": phases})
+    return with_exit_hold(plan, hold_s, lambda ph, e: ph.name == CLEARANCE_PHASE and e.when.signal == "delta_f_hz")
 
 
 def longest_below_s(values: np.ndarray, level: float, dt_s: float) -> float:

@@ -1,4 +1,4 @@
-"""False trips of the crash guard: how close normal landings bring its estimate to the trip level.
+"""Live-like landings: how close they bring the crash guard's estimate to its trip level, where they detect the force.
 
 The guard (:mod:`afm.simulation.guard`) trips on the *estimated* true
 Delta-f, a filter of the noisy PLL output (0.03 Hz rms for the bundled
@@ -14,25 +14,29 @@ have had, for any level, from one set of landings.
 
 It also records where each landing detected the force (the gap at its
 ``contact_detected`` event): the probe's noise spreads it around the
-curve's detection gap.
+curve's detection gap; and how close each came to touching (its margin:
+the closest true gap less the touch gap).
 
 Usage::
 
     python -m afm.studies.landings --n 2000 --seed 5000
     python -m afm.studies.landings --n 40 --seed 0 --protocol protocol-ii
+    python -m afm.studies.landings --n 2000 --seed 5000 --detection-hold-s 0.005   # the plans' former hold
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
+from collections import Counter
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
 from afm.design.document import load_design
-from afm.protocols.plan import load_protocol
+from afm.protocols.plan import Protocol, load_protocol, with_exit_hold
 from afm.protocols.supervisor import Supervisor
 from afm.simulation.config import SimConfig, load_sim_config
 from afm.simulation.engine import Simulator
@@ -42,12 +46,13 @@ from afm_shared.schemas import DesignDocument
 IDLE_STEP_S = 3.1
 
 
-def land_once(design: DesignDocument, config: SimConfig, seed: int, protocol: str = "protocol-iii") -> dict:
+def land_once(design: DesignDocument, config: SimConfig, seed: int, protocol: str | Protocol = "protocol-iii") -> dict:
     """One live-like landing (idle, then land from retracted); its end, deepest estimate and detection gap."""
     sim = Simulator(design, None, config.model_copy(update={"seed": seed}))
     sim.advance(round((seed % 7) * IDLE_STEP_S / sim.dt) + 10)
     sim.reset_min_gap()
-    sup = Supervisor(sim, load_protocol(protocol), stop_before_force=True, keep_records=False)
+    plan = load_protocol(protocol) if isinstance(protocol, str) else protocol
+    sup = Supervisor(sim, plan, stop_before_force=True, keep_records=False)
     run = sup.run(400.0)
     detected = [e["detail"]["sim_gap_m"] for e in run.events if e["kind"] == "contact_detected"]
     return {
@@ -71,9 +76,30 @@ def detection_spread(landings: Sequence[dict], curve_detection_gap_m: float) -> 
     gaps = np.array([r["detection_gap_m"] for r in landings if r["detection_gap_m"] is not None])
     out = {"n": len(landings), "detected": int(gaps.size), "curve_detection_gap_m": curve_detection_gap_m}
     if gaps.size:
-        out |= {"min_m": float(gaps.min()), "median_m": float(np.median(gaps)), "max_m": float(gaps.max()),
+        out |= {"min_m": float(gaps.min()), "median_m": float(np.median(gaps)),
+                "p99_m": float(np.percentile(gaps, 99)), "max_m": float(gaps.max()),
                 "farther_than_1p2_curve_gap": int((gaps > 1.2 * curve_detection_gap_m).sum())}  # fmt: skip
     return out
+
+
+def margin_spread(landings: Sequence[dict], touch_gap_m: float, levels_m: Sequence[float] = (5e-9, 4e-9)) -> dict:
+    """How close the landings came to touching: the margin (closest true gap less the touch gap), its tail.
+
+    Examples
+    --------
+    >>> m = margin_spread([{"min_gap_m": g} for g in (24.5e-9, 27e-9, 30e-9)], 20e-9)
+    >>> m["below"], round(m["min_m"] * 1e9, 3)
+    ({'5e-09': 1, '4e-09': 0}, 4.5)
+    """
+    margin = np.array([r["min_gap_m"] for r in landings]) - touch_gap_m
+    return {
+        "touch_gap_m": touch_gap_m,
+        "min_m": float(margin.min()),
+        "p1_m": float(np.percentile(margin, 1)),
+        "median_m": float(np.median(margin)),
+        "touched": int((margin < 0).sum()),
+        "below": {f"{lvl:g}": int((margin < lvl).sum()) for lvl in levels_m},
+    }
 
 
 def false_trips(landings: Sequence[dict], levels_hz: Sequence[float], guard_hz: float, noise_hz: float) -> dict:
@@ -90,6 +116,7 @@ def false_trips(landings: Sequence[dict], levels_hz: Sequence[float], guard_hz: 
     return {
         "n": len(landings),
         "landed": sum(r["state"] == "landed" for r in landings),
+        "final_states": dict(Counter(r["state"] for r in landings)),  # Protocol II ends "done", not "landed"
         "guard_hz": guard_hz,
         "estimate_noise_hz": noise_hz,
         "deepest_estimate_hz": {"min": float(est.min()), "median": float(np.median(est)), "max": float(est.max())},
@@ -117,20 +144,28 @@ def main(argv: Sequence[str] | None = None) -> dict:
     ap.add_argument("--threads", type=int, default=2, help="landings run side by side (the loop releases the GIL)")
     ap.add_argument("--protocol", choices=("protocol-iii", "protocol-ii"), default="protocol-iii",
                     help="the landing's plan (default protocol-iii)")  # fmt: skip
+    ap.add_argument("--detection-hold-s", type=float, default=None,
+                    help="hold the plan's detection exit this long instead (s; the plan's own by default)")  # fmt: skip
     a = ap.parse_args(argv)
     if a.n < 1 or a.threads < 1:
         ap.error("--n and --threads must be at least 1")
+    if a.detection_hold_s is not None and not (a.detection_hold_s >= 0 and math.isfinite(a.detection_hold_s)):
+        ap.error(f"--detection-hold-s must be a finite number of seconds >= 0, got {a.detection_hold_s}")
+    plan = load_protocol(a.protocol)
+    if a.detection_hold_s is not None:
+        plan = with_exit_hold(plan, a.detection_hold_s, lambda ph, e: e.event == "contact_detected")
     design, config = load_design(), load_sim_config()
     sim = Simulator(design, config=config)
     g = sim.guard
     with ThreadPoolExecutor(a.threads) as ex:
-        landings = list(ex.map(lambda s: land_once(design, config, s, a.protocol), range(a.seed, a.seed + a.n)))
+        landings = list(ex.map(lambda s: land_once(design, config, s, plan), range(a.seed, a.seed + a.n)))
     sigma = g.estimator.noise_hz
     levels = [g.threshold_hz - k * sigma for k in (4.0, 4.5, 5.0)] + [g.guard_hz]
     out = false_trips(landings, levels, g.guard_hz, sigma)
     for row in out["levels"]:
         row["sigmas_beyond_threshold"] = round((g.threshold_hz - row["level_hz"]) / sigma, 2)
     out["detection"] = detection_spread(landings, g.detection_gap_m)
+    out["margin"] = margin_spread(landings, g.touch_gap_m)
     print(json.dumps(out, indent=1))
     return out
 

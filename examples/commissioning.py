@@ -26,12 +26,13 @@ import httpx
 
 from afm.design.spec import load_preset, on_actuator_model
 from afm.model.actuator import load_actuator
+from afm_shared.paths import operator_token_file
 
 
 def token_of(path: Path | None) -> str:
     if os.environ.get("AFM_OPERATOR_TOKEN"):
         return os.environ["AFM_OPERATOR_TOKEN"]
-    p = path or Path(os.environ.get("AFM_DATA_DIR", Path.home() / ".local/share/afm")) / "operator-token"
+    p = path or operator_token_file(os.environ)  # where the service keeps it
     return p.read_text().strip()
 
 

@@ -22,13 +22,14 @@ from pathlib import Path
 import httpx
 import websockets
 
+from afm_shared.paths import operator_token_file
 from afm_shared.schemas import split_binary_frame
 
 
 def token_of(path: Path | None) -> str:
     if os.environ.get("AFM_OPERATOR_TOKEN"):
         return os.environ["AFM_OPERATOR_TOKEN"]
-    p = path or Path(os.environ.get("AFM_DATA_DIR", Path.home() / ".local/share/afm")) / "operator-token"
+    p = path or operator_token_file(os.environ)  # where the service keeps it
     return p.read_text().strip()
 
 

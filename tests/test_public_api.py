@@ -20,6 +20,22 @@ def test_import_afm_stays_light():
     assert out.strip() == "[]"
 
 
+@pytest.mark.parametrize("package", ["afm.analysis", "afm.synthesis", "afm.simulation", "afm.model"])
+def test_each_package_exports_what_it_lists(package):
+    # a notebook reaches the sub-packages' main names in one import; every listed name is there
+    code = f"import {package} as p; print(len(p.__all__), [n for n in p.__all__ if getattr(p, n, None) is None])"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split(" ", 1)
+    assert int(out[0]) >= 4 and out[1].strip() == "[]"
+
+
+def test_the_simulation_settings_load_without_compiling_the_loop():
+    # the exports of afm.simulation are imported on first use: reading a settings file stays light
+    code = "import sys, afm.simulation.config; print(sorted(m for m in sys.modules if m.startswith(('afm.', 'numba'))))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert "afm.simulation.kernel" not in out and "numba" not in out, out
+    assert "afm.simulation.engine" not in out and "afm.simulation.config" in out
+
+
 def test_analyse_takes_a_design_controller_or_ones_own():
     doc = load_design()
     a = afm.analyse("c2", doc)

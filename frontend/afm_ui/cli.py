@@ -33,7 +33,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from urllib.parse import urlsplit
 
-from afm_shared.paths import default_data_dir
+from afm_shared.paths import operator_token_file
 
 from .app import UIConfig, UIError, serve_ui
 
@@ -58,7 +58,7 @@ def resolve_token(env: Mapping[str, str], token_file: Path | None) -> tuple[str 
         return token, f"the file {token_file}"
     if env.get("AFM_OPERATOR_TOKEN"):
         return env["AFM_OPERATOR_TOKEN"].strip(), "AFM_OPERATOR_TOKEN"
-    path = default_data_dir(env) / "operator-token"
+    path = operator_token_file(env)
     try:
         token = path.read_text().strip()
     except OSError:

@@ -9,7 +9,7 @@ What ``afm.service.routers.telemetry`` promises, checked from the outside:
 * a message beyond the server's frame limit (64 KiB) is refused: closed 1009;
 * more messages than the rate limit allows: closed with 1008;
 * a client that stops reading is dropped once a frame waits more than
-  ``SEND_TIMEOUT_S`` for its socket: it gets nothing newer, and meanwhile
+  ``CLIENT_SEND_TIMEOUT_S`` for its socket: it gets nothing newer, and meanwhile
   the loop, the service's memory and another client's stream go on as before.
 
 Throughout, a second client (:class:`Watcher`) keeps receiving frames and
@@ -348,7 +348,7 @@ def ring_filled(service) -> None:
 
 
 def test_a_client_that_stops_reading_is_dropped_and_blocks_nobody(service):
-    stall_s = 5 * telemetry.SEND_TIMEOUT_S  # 10 s: ~30 MB of frames at 50 kHz, were they all buffered
+    stall_s = 5 * telemetry.CLIENT_SEND_TIMEOUT_S  # 10 s: ~30 MB of frames at 50 kHz, were they all buffered
     pid = service.process.pid
     ring_filled(service)
 
@@ -372,7 +372,7 @@ def test_a_client_that_stops_reading_is_dropped_and_blocks_nobody(service):
         frames = [m for m in messages if m["type"] == "samples"]
         assert frames, "it got the beginning of the stream"
         newest = max(f["send_time"] for f in frames) - t_stall
-        assert newest < stall_s - telemetry.SEND_TIMEOUT_S, f"a frame {newest:.1f} s into the stall"
+        assert newest < stall_s - telemetry.CLIENT_SEND_TIMEOUT_S, f"a frame {newest:.1f} s into the stall"
 
     t1 = loop_time(service)
     run_in_own_loop(scenario())

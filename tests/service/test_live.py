@@ -4,7 +4,7 @@ One service for the module, in one xdist group so they share it. Each test
 asks for the state it needs (``landed``, ``recorded_sweep``, ``retracted``)
 and gets there itself when the test before did not leave it there: any test
 runs alone (``pytest -k``), in any order; in the file's order nothing lands
-twice.
+twice. The restart test stops its service, so it has one of its own.
 """
 
 from __future__ import annotations
@@ -77,6 +77,10 @@ def retracted(op) -> dict:
 @pytest.fixture
 def landed(op) -> dict:
     """The tip landed, controller 2 holding it in the force region (landing it if it is not)."""
+    return _land(op)
+
+
+def _land(op) -> dict:
     st = op.get("/api/loop").json()
     if st["mode"] == "in_contact_region":
         return st
@@ -102,16 +106,22 @@ def recorded_sweep(request, op, _sweeps) -> tuple[str, dict]:
     """A finished sweep of this service (``_SWEEP``; recorded once, landing first if needed): its id and summary."""
     if "id" not in _sweeps:
         request.getfixturevalue("landed")
-        r = op.post("/api/sweeps", json=_SWEEP)
-        assert r.status_code == 202, r.text
-        sid = r.json()["sweep_id"]
-        assert op.get(f"/api/sweeps/{sid}").json()["state"] == "running"
-        deadline = time.monotonic() + 30
-        while (s := op.get(f"/api/sweeps/{sid}").json())["state"] == "running":
-            assert time.monotonic() < deadline
-            time.sleep(0.2)
-        _sweeps.update(id=sid, summary=s)
+        sid, summary = _record_sweep(op)
+        _sweeps.update(id=sid, summary=summary)
     return _sweeps["id"], _sweeps["summary"]
+
+
+def _record_sweep(op) -> tuple[str, dict]:
+    """``_SWEEP`` recorded by the landed tip: its id and its summary once done."""
+    r = op.post("/api/sweeps", json=_SWEEP)
+    assert r.status_code == 202, r.text
+    sid = r.json()["sweep_id"]
+    assert op.get(f"/api/sweeps/{sid}").json()["state"] == "running"
+    deadline = time.monotonic() + 30
+    while (s := op.get(f"/api/sweeps/{sid}").json())["state"] == "running":
+        assert time.monotonic() < deadline
+        time.sleep(0.2)
+    return sid, s
 
 
 def test_health_reports_the_running_simulated_loop(service):
@@ -248,23 +258,26 @@ def test_retract_needs_no_token_and_is_logged_with_its_origin(service, op):
         time.sleep(0.1)
 
 
-def test_the_loop_design_and_the_sweeps_survive_a_restart(service, op, recorded_sweep):
-    sid, _ = recorded_sweep
-    r = httpx.post(  # an operator's stop, whose origin and reason the log must keep across the restart
-        f"{service.url}/api/loop/retract", json={"reason": "test stop"}, headers={"X-AFM-Client": "panic-button"}
-    )
-    assert r.status_code == 200
-    wait_loop(op, lambda s: s["mode"] == "retracted", 10)
-    assert op.post("/api/loop/design", json={"design_id": "paper-default"}).status_code == 200
-    csv_before = op.get(f"/api/sweeps/{sid}.csv").text
-    service.process.terminate()
-    service.process.wait(20)
-    with serve_cli(service.data_dir) as again, again.client("reader") as c:
+@pytest.mark.xdist_group("live-restart")  # its own service: beside the module's, not after it
+def test_the_loop_design_and_the_sweeps_survive_a_restart(tmp_path):
+    with serve_cli(tmp_path) as service, service.client("operator-1") as op:
+        _land(op)
+        sid, _ = _record_sweep(op)
+        r = httpx.post(  # an operator's stop, whose origin and reason the log must keep across the restart
+            f"{service.url}/api/loop/retract", json={"reason": "test stop"}, headers={"X-AFM-Client": "panic-button"}
+        )
+        assert r.status_code == 200
+        wait_loop(op, lambda s: s["mode"] == "retracted", 10)
+        assert op.post("/api/loop/design", json={"design_id": "paper-default"}).status_code == 200
+        csv_before = op.get(f"/api/sweeps/{sid}.csv").text
+        service.process.terminate()
+        service.process.wait(20)
+    with serve_cli(tmp_path) as again, again.client("reader") as c:
         assert c.get("/api/loop").json()["design_id"] == "paper-default"
         assert c.get(f"/api/sweeps/{sid}.csv").text == csv_before
     from afm.store import Store
 
-    store = Store.open(service.data_dir / "afm.sqlite3")
+    store = Store.open(tmp_path / "afm.sqlite3")
     try:
         retracts = store.events.list(kind="retract")
         assert any(e.origin.startswith("panic-button@") and "test stop" in e.message for e in retracts)

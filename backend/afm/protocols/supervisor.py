@@ -357,14 +357,9 @@ class Supervisor:
         self._apply_pid(pid)
 
     def _apply_pid(self, pid: dict) -> None:
-        from afm.synthesis.pid import ForcePID
-
         pid = dict(pid)
         self.pid_schedule = pid.pop("schedule", None)
-        self._force_pid = ForcePID(
-            pid["kp_m_per_hz"], pid["ki_m_per_hz_s"], 0.0, 1e-3, pid["slope_hz_per_m"], pid["phase_margin_deg"],
-            0.0, pid["response_time_s"],
-        )  # fmt: skip
+        self._force_pid = tuning.force_pid_of(pid)
         self._set_pid_gains(pid["kp_m_per_hz"], pid["ki_m_per_hz_s"], pid["slope_hz_per_m"])
         self.pid = pid
         self.emit(

@@ -14,7 +14,7 @@ import numpy as np
 from afm.design.document import controller_from_doc, model_from_doc
 from afm.protocols.loop import C_DF, C_REF, C_Z
 from afm.protocols.sweep import piecewise_slopes
-from afm.synthesis.pid import SlopeSchedule, local_slope, tune_force_pid
+from afm.synthesis.pid import ForcePID, SlopeSchedule, local_slope, tune_force_pid
 from afm_shared.schemas import DesignDocument
 
 
@@ -53,3 +53,14 @@ def tune_on_curve(design: DesignDocument, data: np.ndarray, setpoint_hz: float, 
         "tuning_time_s": time.perf_counter() - t0,
         "schedule": schedule,
     }
+
+
+def force_pid_of(tuned: dict) -> ForcePID:
+    """The PI the loop runs for a tuning (:func:`tune_on_curve`'s scalars): no derivative, a 1-ms filter.
+
+    What the supervisor keeps to rescale the gains when the setpoint moves (:meth:`SlopeSchedule.pid_for`).
+    """
+    return ForcePID(
+        tuned["kp_m_per_hz"], tuned["ki_m_per_hz_s"], 0.0, 1e-3, tuned["slope_hz_per_m"], tuned["phase_margin_deg"],
+        0.0, tuned["response_time_s"],
+    )  # fmt: skip

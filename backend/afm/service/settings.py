@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Literal
 
 from afm.errors import AFMError
-from afm_shared.paths import default_data_dir
+from afm_shared.paths import OPERATOR_TOKEN_FILE, default_data_dir
 
 
 class SettingsError(AFMError):
@@ -193,7 +193,7 @@ class Settings:
 
     @property
     def token_file(self) -> Path:
-        return self.data_dir / "operator-token"
+        return self.data_dir / OPERATOR_TOKEN_FILE
 
     @property
     def database_file(self) -> Path:

@@ -78,6 +78,8 @@ MAX_TELEMETRY_ROWS = 5000
 SEND_BUFFER_BYTES = 256 * 1024
 #: how long a new backend waits for the previous connection to end before it is told "busy"
 BUSY_GRACE_S = 1.0
+#: how long the "busy" answer to a second backend may take to send before its socket is closed anyway
+BUSY_REPLY_TIMEOUT_S = 1.0
 SWEEP_BLOCK_SAMPLES = 2500
 BACKLOG_LIMIT = 256
 #: relative difference above which an uploaded matrix is reported as differing from the target's own
@@ -529,7 +531,7 @@ class Emulator:
             log.warning("refused a second backend from %s", peer)
             busy_msg = wire.Error(code="busy", message=f"this target already serves a backend ({self.session_peer})")
             with contextlib.suppress(OSError):
-                sock.settimeout(1.0)
+                sock.settimeout(BUSY_REPLY_TIMEOUT_S)
                 sock.sendall(wire.encode(busy_msg))
             sock.close()
 

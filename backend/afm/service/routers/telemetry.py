@@ -10,7 +10,7 @@ binary message of little-endian float64 columns behind a JSON header
 errors are JSON text either way. The loop never waits for a client: one that
 falls behind loses its oldest frames and its next frame says so
 (``overflow``, ``dropped``); one whose socket does not take a frame within
-``SEND_TIMEOUT_S`` is dropped: it is sent nothing more, and its close frame
+``CLIENT_SEND_TIMEOUT_S`` is dropped: it is sent nothing more, and its close frame
 (1008, saying why) follows what its socket still holds, should it read again.
 
 A client only ever sends small telemetry configs. Anything else (a binary
@@ -45,7 +45,8 @@ from afm_shared.schemas import StateMsg, TelemetryConfig, TelemetryHello
 router = APIRouter(tags=["telemetry"])
 
 STATE_PERIOD_S = 0.1
-SEND_TIMEOUT_S = 2.0
+#: a WebSocket client whose socket takes no frame for this long is dropped (the wire to a target has its own)
+CLIENT_SEND_TIMEOUT_S = 2.0
 MAX_CLIENT_MESSAGE = 4096
 MAX_CLIENT_ERRORS = 20
 CLIENT_MESSAGES_PER_S = 20.0
@@ -111,7 +112,7 @@ async def _stream(ws: WebSocket, rate_hz: float, encoding: Literal["json", "bina
 
     async def send_frame(frame: str | bytes) -> None:
         sending = ws.send_bytes(frame) if isinstance(frame, bytes) else ws.send_text(frame)
-        await asyncio.wait_for(sending, SEND_TIMEOUT_S)
+        await asyncio.wait_for(sending, CLIENT_SEND_TIMEOUT_S)
 
     async def send(obj: dict) -> None:
         await send_frame(json.dumps(obj, allow_nan=False))
@@ -175,7 +176,7 @@ async def _stream(ws: WebSocket, rate_hz: float, encoding: Literal["json", "bina
         # stalled: drop it, the loop and the others go on. Say why: a plain close (1000, no reason)
         # reached a client that read again as if the stream had ended normally
         close_code = POLICY_VIOLATION
-        close_reason = f"dropped: a frame waited more than {SEND_TIMEOUT_S:g} s for this client to read"
+        close_reason = f"dropped: a frame waited more than {CLIENT_SEND_TIMEOUT_S:g} s for this client to read"
     except (WebSocketDisconnect, RuntimeError):
         pass  # the client left
     finally:

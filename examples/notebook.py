@@ -2,9 +2,11 @@
 # # The product as a library: design, analyse, change a controller by hand, simulate, plot
 #
 # A plain script with `# %%` cells (VS Code, Jupyter's jupytext, Spyder run it cell by cell).
-# Every object is the product's own: the design document, the 90-model set, a `Controller`,
-# the simulated AFM. Run it whole with `python examples/notebook.py [OUT_DIR]`; the test
-# suite does (tests/plans/test_notebook.py).
+# Every object is the product's own: the hybrid controller (`HybridController`: controllers 1
+# and 2, compensators, force PID), the 90-model set, a `Controller`, the simulated AFM; the
+# short way in is the four functions of `afm` (`synthesise`, `analyse`, `simulate`, `sweep`).
+# Run it whole with `python examples/notebook.py [OUT_DIR]`; the test suite does
+# (tests/test_notebook.py).
 
 # %%
 import sys
@@ -17,11 +19,9 @@ matplotlib.use("Agg")  # figures to files; drop this line in an interactive note
 import matplotlib.pyplot as plt
 import numpy as np
 
-from afm.analysis import step_analysis
-from afm.design import load_design
-from afm.design.document import controller_from_doc, model_from_doc, models_from_doc
-from afm.protocols import load_protocol
-from afm.protocols.runs import run_protocol
+import afm
+from afm.design import HybridController, load_design
+from afm.design.document import model_from_doc, models_from_doc
 from afm.simulation import kernel as kn
 from afm.simulation.config import load_sim_config
 
@@ -31,16 +31,18 @@ out.mkdir(parents=True, exist_ok=True)
 # %% [markdown]
 # ## 1. The design of the paper preset
 #
-# `afm.design.build.run_design(afm.design.spec.load_preset("paper"))` synthesises it (about 25 s on
-# two cores: controllers 1 and 2 by multimodel eigenstructure assignment with the Fig. 8 search,
-# the compensators, the force PID, the H-infinity baseline). The product ships its result, and
+# `afm.synthesise("paper")` synthesises it (about 25 s on two cores: controllers 1 and 2 by
+# multimodel eigenstructure assignment with the Fig. 8 search, the compensators, the force PID,
+# the H-infinity baseline) and returns the `HybridController`. The product ships its result, and
 # `tests/synthesis/test_cli.py` proves that the shipped document is what the preset produces;
-# loading it keeps this script quick.
+# reading it keeps this script quick (uncomment the synthesis to run it).
 
 # %%
-doc = load_design()
+# hybrid = afm.synthesise("paper")
+hybrid = HybridController.from_document(load_design())
+doc = hybrid.document
 models = models_from_doc(doc)
-c2 = controller_from_doc(doc.c2)
+c2 = hybrid.c2
 spec2 = doc.spec.c2.specs
 print(f"design {doc.name!r}: c2 of order {c2.order}; {len(models.models)} models")
 
@@ -48,8 +50,7 @@ print(f"design {doc.name!r}: c2 of order {c2.order}; {len(models.models)} models
 # ## 2. Controller 2 on the 90 models (exact step responses)
 
 # %%
-horizon = 10 * spec2.settling_time_max_s
-a = step_analysis(models, c2, horizon_s=horizon)
+a = afm.analyse("c2", hybrid)  # over 10 settling-time specs
 print(
     f"c2: {a.n_stable}/{a.n_models} stable, worst overshoot {np.nanmax(a.overshoot_pct):.2f} % "
     f"(spec {spec2.overshoot_max_pct:g} %), worst settling {np.nanmax(a.settling_time_s) * 1e3:.2f} ms "
@@ -59,12 +60,14 @@ print(
 # %% [markdown]
 # ## 3. A controller changed by hand
 #
-# Half the feedback gain of controller 2 (its output matrix and feedthrough): a softer loop. The
-# analysis says what it costs before anything moves.
+# Half the feedback gain of controller 2 (its output matrix and feedthrough): a softer loop, in a
+# hybrid controller of its own. The analysis says what it costs before anything moves.
 
 # %%
 soft = replace(c2, Cc=0.5 * c2.Cc, Dcy=0.5 * c2.Dcy, Dcr=0.5 * c2.Dcr, name="c2 at half gain")
-b = step_analysis(models, soft, horizon_s=horizon)
+mine = replace(hybrid, c2=soft)
+print(f"changed by hand: {mine.changed_by_hand()}")
+b = afm.analyse("c2", mine)
 print(
     f"{soft.name}: {b.n_stable}/{b.n_models} stable, worst overshoot {np.nanmax(b.overshoot_pct):.2f} %, "
     f"worst settling {np.nanmax(b.settling_time_s) * 1e3:.2f} ms"
@@ -77,8 +80,8 @@ print(
 nominal = model_from_doc(doc.c2.nominal)
 config = load_sim_config()
 runs = {}
-for label, ctl in (("c2 as designed", c2), (soft.name, soft)):
-    res, summary = run_protocol(doc, load_protocol("protocol-ii"), nominal, config, controllers={"c2": ctl})
+for label, design in (("c2 as designed", hybrid), (soft.name, mine)):
+    res, summary = afm.simulate("protocol-ii", design, model=nominal, config=config)
     runs[label] = res
     margin = summary["margin_m"]
     print(

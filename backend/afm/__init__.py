@@ -16,8 +16,10 @@ Nanoscale" (IEEE/ASME T-Mech). Sub-packages follow the data flow:
 
 The four functions below are the short way in for a notebook: synthesise
 a design, analyse a controller, simulate a plan, sweep a force curve
-(``synthesise``, not ``design``: :mod:`afm.design` is the sub-package). Each takes and returns the product's own objects
-(:class:`~afm_shared.schemas.DesignDocument`, :class:`afm.model.Controller`,
+(``synthesise``, not ``design``: :mod:`afm.design` is the sub-package).
+Each takes and returns the product's own objects
+(:class:`afm.design.HybridController` or its
+:class:`~afm_shared.schemas.DesignDocument`, :class:`afm.model.Controller`,
 :class:`afm.model.ModelSet`, the run's records and summary); the
 sub-packages have the rest (``examples/notebook.py`` walks through them).
 """
@@ -31,6 +33,7 @@ __version__ = "0.1.0"
 
 if TYPE_CHECKING:  # the heavy imports happen in the functions: ``import afm`` stays instant
     from afm.analysis.step import StepAnalysis
+    from afm.design.hybrid import HybridController
     from afm.model import Controller, ModelSet, PlantModel
     from afm.protocols.plan import Protocol
     from afm.protocols.supervisor import RunResult
@@ -40,7 +43,7 @@ if TYPE_CHECKING:  # the heavy imports happen in the functions: ``import afm`` s
 __all__ = ["analyse", "simulate", "sweep", "synthesise"]
 
 
-def synthesise(spec: str | DesignSpec = "paper", *, workers: int = 1) -> DesignDocument:
+def synthesise(spec: str | DesignSpec = "paper", *, workers: int = 1) -> HybridController:
     """Synthesise the complete hybrid controller of a spec (paper Sections IV-VII).
 
     Controllers 1 and 2 by multimodel eigenstructure assignment with modal
@@ -58,9 +61,12 @@ def synthesise(spec: str | DesignSpec = "paper", *, workers: int = 1) -> DesignD
 
     Returns
     -------
-    DesignDocument
-        ``afm.design.save_design(doc, path)`` writes it; ``afm.design.load_design()``
-        loads the shipped result of the paper preset without the ~25 s of synthesis.
+    HybridController
+        Controllers 1 and 2, the compensators, the force PID and the
+        baseline as objects; ``.to_document()`` is the design document that
+        ``afm.design.save_design(doc, path)`` writes.
+        ``HybridController.from_document(afm.design.load_design())`` gives
+        the shipped result of the paper preset without the ~25 s of synthesis.
 
     Raises
     ------
@@ -72,8 +78,8 @@ def synthesise(spec: str | DesignSpec = "paper", *, workers: int = 1) -> DesignD
     The paper preset (about 25 s on two cores), saved where ``afm serve`` or
     ``afm design --out`` would read it::
 
-        doc = afm.synthesise("paper")
-        afm.design.save_design(doc, "paper.json")
+        hybrid = afm.synthesise("paper")
+        afm.design.save_design(hybrid.to_document(), "paper.json")
     """
     from pathlib import Path
 
@@ -86,7 +92,7 @@ def synthesise(spec: str | DesignSpec = "paper", *, workers: int = 1) -> DesignD
 
 def analyse(
     controller: str | Controller = "c2",
-    design_doc: DesignDocument | None = None,
+    design_doc: DesignDocument | HybridController | None = None,
     *,
     models: ModelSet | None = None,
     horizon_s: float | None = None,
@@ -98,8 +104,9 @@ def analyse(
     controller : {"c1", "c2", "hinf"} or Controller
         A controller of the design, or one of your own (e.g. a design's
         controller with gains changed by hand: ``dataclasses.replace(c2, Cc=...)``).
-    design_doc : DesignDocument, optional
-        Default: the shipped design of the paper preset.
+    design_doc : DesignDocument or HybridController, optional
+        Default: the shipped design of the paper preset. A name of
+        ``controller`` is the hybrid controller's own (changed by hand or not).
     models : ModelSet, optional
         Default: the design's model set (the 90-model grid).
     horizon_s : float, optional
@@ -119,15 +126,18 @@ def analyse(
     (90, True)
     """
     from afm.analysis import step_analysis
-    from afm.design import controller_from_doc, load_design, models_from_doc
+    from afm.design import HybridController, load_design, models_from_doc
 
-    doc = design_doc if design_doc is not None else load_design()
+    hybrid = HybridController.from_document(load_design()) if design_doc is None else design_doc
+    if not isinstance(hybrid, HybridController):
+        hybrid = HybridController.from_document(hybrid)
+    doc = hybrid.document
     name = controller if isinstance(controller, str) else "c2"
     if isinstance(controller, str):
-        docs = {"c1": doc.c1, "c2": doc.c2, "hinf": doc.hinf}
-        if controller not in docs or docs[controller] is None:
-            raise ValueError(f"no controller {controller!r} in design {doc.name!r}: one of {sorted(docs)}")
-        controller = controller_from_doc(docs[controller])
+        own = {"c1": hybrid.c1, "c2": hybrid.c2, "hinf": hybrid.hinf}
+        if own.get(controller) is None:
+            raise ValueError(f"no controller {controller!r} in design {doc.name!r}: one of {sorted(own)}")
+        controller = own[controller]
     if horizon_s is None:
         specs = doc.spec.c1.specs if name == "c1" else doc.spec.c2.specs
         horizon_s = 10 * specs.settling_time_max_s
@@ -136,7 +146,7 @@ def analyse(
 
 def simulate(
     protocol: str | Protocol = "protocol-ii",
-    design_doc: DesignDocument | None = None,
+    design_doc: DesignDocument | HybridController | None = None,
     *,
     model: PlantModel | None = None,
     controllers: Mapping[str, Controller] | None = None,
@@ -150,8 +160,9 @@ def simulate(
     protocol : str or Protocol
         A bundled plan (``"protocol-i"``, ``"protocol-ii"``, ``"protocol-iii"``),
         a path to an ``afm-protocol/1`` file, or a plan object.
-    design_doc : DesignDocument, optional
-        Default: the shipped design of the paper preset.
+    design_doc : DesignDocument or HybridController, optional
+        Default: the shipped design of the paper preset (a hybrid
+        controller runs its own objects, :class:`afm.simulation.Simulator`).
     model : PlantModel, optional
         The actuator's dynamics (default: the design's nominal model).
     controllers : mapping of str to Controller, optional

@@ -29,7 +29,7 @@ def main() -> None:
             a = identify(read_records(_records(folder, hidden, seed=7)), load_actuator()).actuator
             path = folder / "identified.json"
             path.write_text(json.dumps(a.model_dump(mode="json")))
-            doc = run_design(on_actuator_file(load_preset("paper"), path))
+            doc = run_design(on_actuator_file(load_preset("paper"), path)).to_document()
         g = a.static_gain_m_per_v
         print(f"{name}: identified gain {g.min * 1e9:.2f}-{g.max * 1e9:.2f} nm/V")
         for line in doc.summary[1:3]:  # c1, c2

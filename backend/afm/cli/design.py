@@ -48,7 +48,7 @@ def run_design_cmd(args) -> int:
     if args.actuator is not None:
         spec = on_actuator_file(spec, args.actuator)
     t0 = time.perf_counter()
-    doc = run_design(spec, progress=ProgressPrinter(args.quiet))
+    doc = run_design(spec, progress=ProgressPrinter(args.quiet)).to_document()
     elapsed = time.perf_counter() - t0
     print("\n".join(doc.summary))
     print(f"synthesis and analysis took {elapsed:.1f} s")

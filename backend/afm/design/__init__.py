@@ -1,4 +1,4 @@
-"""Design documents: spec in, synthesis, analysis, JSON out."""
+"""Design documents: spec in, synthesis, analysis, JSON out; the hybrid controller as objects."""
 
 from afm.design.build import run_design
 from afm.design.document import (
@@ -12,9 +12,11 @@ from afm.design.document import (
     parse_design,
     save_design,
 )
+from afm.design.hybrid import HybridController
 from afm.design.spec import load_preset, load_spec, parse_spec, preset_names
 
 __all__ = [
+    "HybridController",
     "compensators_from_doc",
     "controller_from_doc",
     "default_design_path",

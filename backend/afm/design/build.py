@@ -2,8 +2,9 @@
 
 ``run_design`` synthesises controllers 1 and 2 (Fig. 8 loop), the bumpless
 compensators Cp1/Cp2 (model 23), the force PID (Fig. 20b) and the
-H-infinity baseline, analyses each on every grid model and returns one
-:class:`DesignDocument` (SI units, JSON-ready).
+H-infinity baseline, analyses each on every grid model and returns them as
+a :class:`~afm.design.hybrid.HybridController`, whose ``to_document()`` is
+the :class:`DesignDocument` (SI units, JSON-ready).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from afm.analysis.implementation import implemented_loop_radius
 from afm.analysis.margins import stability_margins
 from afm.analysis.specs import SpecCheck, check_specs
 from afm.analysis.step import StepAnalysis, step_analysis
+from afm.design.hybrid import HybridController
 from afm.errors import SpecError
 from afm.model.actuator import ActuatorFile, load_actuator, load_named_actuator, parse_actuator
 from afm.model.controller import Controller
@@ -284,7 +286,7 @@ def _controller_line(doc: ControllerDoc) -> str:
     return "; ".join(parts)
 
 
-def run_design(spec: DesignSpec, *, workers: int = 1, progress: Progress | None = None) -> DesignDocument:
+def run_design(spec: DesignSpec, *, workers: int = 1, progress: Progress | None = None) -> HybridController:
     """Synthesise and analyse the complete hybrid controller described by ``spec``.
 
     Parameters
@@ -297,7 +299,10 @@ def run_design(spec: DesignSpec, *, workers: int = 1, progress: Progress | None 
 
     Returns
     -------
-    DesignDocument
+    HybridController
+        The controllers, compensators, PID and baseline as objects;
+        ``.to_document()`` is the design document (spec, analysis on every
+        model, search history) that ``save_design`` writes.
     """
     params = spec_actuator(spec)
     grid = model_grid(params)
@@ -348,7 +353,7 @@ def run_design(spec: DesignSpec, *, workers: int = 1, progress: Progress | None 
         response_time_min_s=fp.response_time_min_s,
         phase_margin_deg=fp.phase_margin_deg,
     )
-    hinf_doc = None
+    hinf_doc, hctl = None, None
     hinf_line = "H-infinity baseline: disabled"
     if spec.hinf.enabled:
         if progress:
@@ -387,7 +392,7 @@ def run_design(spec: DesignSpec, *, workers: int = 1, progress: Progress | None 
     ]
     if progress:
         progress(1.0, "done")
-    return DesignDocument(
+    doc = DesignDocument(
         format=DESIGN_FORMAT,
         name=spec.name,
         generator=f"afm {afm.__version__}",
@@ -400,4 +405,7 @@ def run_design(spec: DesignSpec, *, workers: int = 1, progress: Progress | None 
         compensators=[compensator_doc(cp1, ctls["c2"]), compensator_doc(cp2, ctls["c1"])],
         force_pid=ForcePIDDoc(**pid.__dict__),
         summary=summary,
+    )
+    return HybridController(
+        c1=ctls["c1"], c2=ctls["c2"], compensators={"c2": cp1, "c1": cp2}, force_pid=pid, hinf=hctl, document=doc
     )

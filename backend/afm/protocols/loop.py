@@ -17,10 +17,12 @@ condition (:class:`Exit`) and the divergence it may raise.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Protocol
 
 import numpy as np
 
+from afm.model.controller import Controller
 from afm.simulation.engine import Exit, Record, SensorFault, SimulationDiverged
 from afm.simulation.guard import CrashGuard
 from afm.simulation.kernel import C_DF, C_REF, C_Z, CRASHED, EXITED, N_COLS, RAN, SENSOR_FAULT, SENSOR_OK
@@ -51,6 +53,7 @@ class Loop(Protocol):
     """
 
     design: DesignDocument
+    controllers: Mapping[str, Controller]  # the ones it runs ("c1", "c2"): the design's, or changed by hand
     probe: ProbeParams
     guard: CrashGuard
     dt: float

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from afm.design.hybrid import HybridController
 from afm.errors import AFMError
 from afm.model.controller import Controller
 from afm.model.plant import PlantModel
@@ -58,7 +59,7 @@ def settling_specs(design: DesignDocument) -> dict[str, float]:
 
 
 def run_protocol(
-    design: DesignDocument,
+    design: DesignDocument | HybridController,
     protocol: Protocol,
     model: PlantModel | None,
     config: SimConfig,
@@ -95,7 +96,7 @@ def run_protocol(
     except SimulationDiverged as exc:
         res = sup.result()
         res.state, res.message = "diverged", str(exc)
-    return res, summarize(res, settling_specs(design), sim=sim)
+    return res, summarize(res, settling_specs(sim.design), sim=sim)
 
 
 def write_run_csv(path: Path, res: RunResult, model: PlantModel | None = None) -> None:

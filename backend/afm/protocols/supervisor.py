@@ -333,7 +333,7 @@ class Supervisor:
         setpoint = self.sim.setpoint_hz
         if force and isinstance(force[0], float) and not self.stop_before_force:
             setpoint = force[0]
-        args = (self.sim.design, data, setpoint, self.sim.probe.pll_time_constant_s)
+        args = (self.sim.design, self.sim.controllers["c2"], data, setpoint, self.sim.probe.pll_time_constant_s)
         if self.background is None:
             self._apply_pid(tuning.tune_on_curve(*args))
         else:

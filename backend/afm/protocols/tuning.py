@@ -11,15 +11,21 @@ import time
 
 import numpy as np
 
-from afm.design.document import controller_from_doc, model_from_doc
+from afm.design.document import model_from_doc
+from afm.model.controller import Controller
 from afm.protocols.loop import C_DF, C_REF, C_Z
 from afm.protocols.sweep import piecewise_slopes
 from afm.synthesis.pid import ForcePID, SlopeSchedule, local_slope, tune_force_pid
 from afm_shared.schemas import DesignDocument
 
 
-def tune_on_curve(design: DesignDocument, data: np.ndarray, setpoint_hz: float, pll_time_constant_s: float) -> dict:
+def tune_on_curve(
+    design: DesignDocument, c2: Controller, data: np.ndarray, setpoint_hz: float, pll_time_constant_s: float
+) -> dict:
     """PID gains for the local slope at ``setpoint_hz`` of recorded rows, the PLL's lag in the model.
+
+    The PID drives controller 2's reference: ``c2`` is the one the loop runs
+    (the design's, or one changed by hand), on the design's nominal model.
 
     Returns the scalars of the tuning and, under ``"schedule"``, the
     :class:`~afm.synthesis.pid.SlopeSchedule` of the measured curve (the
@@ -32,7 +38,7 @@ def tune_on_curve(design: DesignDocument, data: np.ndarray, setpoint_hz: float, 
     slope = local_slope(z, df, setpoint_hz)
     fp = design.spec.force_pid
     pid = tune_force_pid(
-        controller_from_doc(design.c2),
+        c2,
         model_from_doc(design.c2.nominal),
         slope,
         pll_time_constant_s=pll_time_constant_s,

@@ -75,7 +75,7 @@ def design_worker(spec_json: str, conn: Connection, parent_pid: int) -> None:
         conn.send(("progress", float(fraction), message))
 
     try:
-        doc = run_design(parse_spec(json.loads(spec_json), "spec"), progress=progress)
+        doc = run_design(parse_spec(json.loads(spec_json), "spec"), progress=progress).to_document()
         conn.send(("done", dumps_design(doc), asdict(DesignMeta.of(doc))))
     except AFMError as exc:
         conn.send(("failed", str(exc)))

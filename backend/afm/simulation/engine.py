@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from afm.design.document import compensators_from_doc, controller_from_doc, model_from_doc
+from afm.design.hybrid import HybridController
 from afm.errors import AFMError
 from afm.model.actuator import load_actuator
 from afm.model.controller import Controller
@@ -268,8 +269,11 @@ class Simulator:
 
     Parameters
     ----------
-    design : DesignDocument
-        Controllers c1 and c2, compensators, force PID.
+    design : DesignDocument or HybridController
+        Controllers c1 and c2, compensators, force PID; the document's
+        actuator limits (a :class:`~afm.design.hybrid.HybridController`
+        runs its own objects, changed by hand or not, with its document's
+        limits).
     model : PlantModel, optional
         The actuator (default: the design's c2 nominal model). With
         hysteresis on, the model gets its own hysteresis: its static gain
@@ -310,7 +314,7 @@ class Simulator:
 
     def __init__(
         self,
-        design: DesignDocument,
+        design: DesignDocument | HybridController,
         model: PlantModel | None = None,
         config: SimConfig | None = None,
         probe: ProbeParams | None = None,
@@ -322,6 +326,9 @@ class Simulator:
         unknown = set(controllers or {}) - set(CONTROLLERS)
         if unknown:
             raise ValueError(f"controllers may replace {' and '.join(CONTROLLERS)}, not {', '.join(sorted(unknown))}")
+        hybrid = design if isinstance(design, HybridController) else None
+        if hybrid is not None:  # the objects run; the document they came from gives the limits
+            design, controllers = hybrid.document, {**hybrid.controllers, **(controllers or {})}
         self.design = design
         self.config = cfg = config or load_sim_config()
         # the simulated stage: the caller's model, else the hidden actuator's nominal model (a truth the design and an
@@ -351,17 +358,14 @@ class Simulator:
         )  # fmt: skip
         self.hout = np.zeros(self.hyst.thresholds_v.size)
         # controllers (c1 = index 0, c2 = index 1) and the compensators that drive them offline
-        comps = compensators_from_doc(design)
+        comps = dict(hybrid.compensators) if hybrid is not None else compensators_from_doc(design)
         if not compensators:
             comps = {c: Compensator(f"none-{c}", c, 0.0, 0.0, ()) for c in CONTROLLERS}
         given = dict(controllers or {})  # a controller made by hand runs in place of the document's
-        self.load_controllers(
-            [
-                discretise_controller(given.get(c) or controller_from_doc(getattr(design, c)), comps[c], self.dt)
-                for c in CONTROLLERS
-            ]
-        )
-        pid = design.force_pid
+        #: the controllers this loop runs, continuous-time (the force PID is tuned on controller 2's loop)
+        self.controllers = {c: given.get(c) or controller_from_doc(getattr(design, c)) for c in CONTROLLERS}
+        self.load_controllers([discretise_controller(self.controllers[c], comps[c], self.dt) for c in CONTROLLERS])
+        pid = hybrid.force_pid if hybrid is not None else design.force_pid
         self.pid = np.array([pid.kp_m_per_hz, pid.ki_m_per_hz_s, pid.kd_m_s_per_hz])
         self.pid_slope_hz_per_m = pid.slope_hz_per_m
         # probe chain

@@ -12,29 +12,22 @@ from __future__ import annotations
 
 import numpy as np
 
+from afm_shared.closed_loop import closed_loop_stack
 from afm_shared.schemas import ControllerDoc, DesignDocument, GridModelDoc
 
 
 def closed_loops(models: list[GridModelDoc], ctl: ControllerDoc) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``A`` (g, N, N), ``B`` (g, N), ``C`` (g, N) of the loops r -> y, state ``[x; xc]``.
 
-    ``A = [[A + B Dcy C, B Cc], [Bcy C, Ac]]``, ``B = [B Dcr; Bcr]``, ``C = [C, 0]``.
+    ``A = [[A + B Dcy C, B Cc], [Bcy C, Ac]]``, ``B = [B Dcr; Bcr]``, ``C = [C, 0]``
+    (:func:`afm_shared.closed_loop.closed_loop_stack`, the backend's analysis builds the same).
     """
-    A = np.array([m.A for m in models])
-    b = np.array([m.B for m in models])[:, :, 0]
-    c = np.array([m.C for m in models])[:, 0, :]
-    Ac, Bcy, Bcr, Cc = (np.array(x) for x in (ctl.Ac, ctl.Bcy, ctl.Bcr, ctl.Cc))
-    dcy, dcr = ctl.Dcy[0][0], ctl.Dcr[0][0]
-    g, n, _ = A.shape
-    nc = Ac.shape[0]
-    Acl = np.zeros((g, n + nc, n + nc))
-    Acl[:, :n, :n] = A + dcy * b[:, :, None] * c[:, None, :]
-    Acl[:, :n, n:] = b[:, :, None] * Cc[0][None, None, :]
-    Acl[:, n:, :n] = Bcy[:, 0][None, :, None] * c[:, None, :]
-    Acl[:, n:, n:] = Ac
-    Bcl = np.concatenate([b * dcr, np.broadcast_to(Bcr[:, 0], (g, nc))], axis=1)
-    Ccl = np.concatenate([c, np.zeros((g, nc))], axis=1)
-    return Acl, Bcl, Ccl
+    Acl, Bcl, Cy, _, _ = closed_loop_stack(
+        np.array([m.A for m in models]), np.array([m.B for m in models])[:, :, 0],
+        np.array([m.C for m in models])[:, 0, :], np.array(ctl.Ac), np.array(ctl.Bcy)[:, 0], np.array(ctl.Bcr)[:, 0],
+        np.array(ctl.Cc)[0], ctl.Dcy[0][0], ctl.Dcr[0][0],
+    )  # fmt: skip
+    return Acl, Bcl, Cy
 
 
 def expm(M: np.ndarray, terms: int = 18) -> np.ndarray:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from afm.service.fanout import FRAME_PERIOD_S, MAX_QUEUED_FRAMES, Subscription, TelemetryFanout, _Frame
-from afm.targets.base import TelemetryRing
+from afm.targets.target import TelemetryRing
 from afm_shared.schemas import BINARY_PREFIX, split_binary_frame
 from afm_shared.schemas.loop import TELEMETRY_COLUMNS, TelemetryFrame
 from tests.aio import run_in_own_loop

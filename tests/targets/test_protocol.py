@@ -18,8 +18,8 @@ from pydantic import ValidationError
 
 from afm.design import load_design
 from afm.simulation.engine import Simulator
-from afm.targets.base import TELEMETRY_COLUMNS
 from afm.targets.remote import build_upload
+from afm.targets.target import TELEMETRY_COLUMNS
 from afm.targets.wire import (
     HEADER,
     MAX_FRAME_BYTES,

@@ -72,7 +72,7 @@ def test_the_pace_is_the_speed_asked_and_never_faster():
 
 def test_the_loop_runner_adapts_every_simulator_it_builds_and_lands_only_the_plans_it_was_given():
     from afm.protocols.plan import load_protocol
-    from afm.targets.base import CommandRefused
+    from afm.targets.target import CommandRefused
 
     built = []
 

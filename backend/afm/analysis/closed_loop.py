@@ -8,6 +8,7 @@ import numpy as np
 
 from afm.model.controller import Controller
 from afm.model.plant import ModelSet
+from afm_shared.closed_loop import closed_loop_stack
 
 
 @dataclass(frozen=True)
@@ -30,27 +31,14 @@ class ClosedLoopStack:
 
 
 def stack_closed_loops(models: ModelSet, ctl: Controller) -> ClosedLoopStack:
-    """``A_cl = [[A + B Dcy C, B Cc], [Bcy C, Ac]]`` for every model."""
-    A, B, C = models.A, models.B, models.C
-    g, n, _ = A.shape
-    nc = ctl.order
-    N = n + nc
-    b = B[:, :, 0]  # (g, n)
-    c = C[:, 0, :]  # (g, n)
-    Acl = np.empty((g, N, N))
-    Acl[:, :n, :n] = A + ctl.Dcy[0, 0] * b[:, :, None] * c[:, None, :]
-    Acl[:, :n, n:] = b[:, :, None] * ctl.Cc[0][None, None, :]
-    Acl[:, n:, :n] = ctl.Bcy[:, 0][None, :, None] * c[:, None, :]
-    Acl[:, n:, n:] = ctl.Ac
-    Bcl = np.empty((g, N))
-    Bcl[:, :n] = b * ctl.Dcr[0, 0]
-    Bcl[:, n:] = ctl.Bcr[:, 0]
-    Cy = np.zeros((g, N))
-    Cy[:, :n] = c
-    Cu = np.empty((g, N))
-    Cu[:, :n] = ctl.Dcy[0, 0] * c
-    Cu[:, n:] = ctl.Cc[0]
-    return ClosedLoopStack(Acl, Bcl, Cy, Cu, np.full(g, ctl.Dcr[0, 0]))
+    """``A_cl = [[A + B Dcy C, B Cc], [Bcy C, Ac]]`` for every model (the product's one builder,
+    :func:`afm_shared.closed_loop.closed_loop_stack`)."""
+    return ClosedLoopStack(
+        *closed_loop_stack(
+            models.A, models.B[:, :, 0], models.C[:, 0, :], ctl.Ac, ctl.Bcy[:, 0], ctl.Bcr[:, 0], ctl.Cc[0],
+            ctl.Dcy[0, 0], ctl.Dcr[0, 0],
+        )
+    )  # fmt: skip
 
 
 def max_real_poles(stack: ClosedLoopStack) -> np.ndarray:

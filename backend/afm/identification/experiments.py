@@ -141,7 +141,7 @@ def start_on_target(target) -> tuple[int, float]:
     IdentificationError
         The target refused (the tip not retracted, offline): the message says why.
     """
-    from afm.targets.base import CommandRefused, TargetOffline
+    from afm.targets.target import CommandRefused, TargetOffline
 
     cursor = target.telemetry.head
     try:

@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from afm.model.plant import PlantModel
+from afm_shared.closed_loop import closed_loop_stack
 
 if TYPE_CHECKING:  # python-control is imported where its objects are made: with it come scipy.signal and
     import control  # matplotlib (1.5 s), which a process that only simulates or serves never needs
@@ -64,11 +65,10 @@ def closed_loop(model: PlantModel, ctl: Controller) -> control.StateSpace:
 
     ``A_cl = [[A + B Dcy C, B Cc], [Bcy C, Ac]]`` (Dcr adds ``B Dcr`` to the input).
     """
-    A, B, C = model.A, model.B, model.C
-    Acl = np.block([[A + B @ ctl.Dcy @ C, B @ ctl.Cc], [ctl.Bcy @ C, ctl.Ac]])
-    Bcl = np.vstack([B @ ctl.Dcr, ctl.Bcr])
-    Ccl = np.vstack([np.hstack([C, np.zeros((1, ctl.order))]), np.hstack([ctl.Dcy @ C, ctl.Cc])])
-    Dcl = np.vstack([[0.0], ctl.Dcr[0]])
+    Acl, Bcl, Cy, Cu, Du = closed_loop_stack(
+        model.A[None], model.B[None, :, 0], model.C[None, 0, :], ctl.Ac, ctl.Bcy[:, 0], ctl.Bcr[:, 0], ctl.Cc[0],
+        ctl.Dcy[0, 0], ctl.Dcr[0, 0],
+    )  # fmt: skip
     import control
 
-    return control.ss(Acl, Bcl, Ccl, Dcl)
+    return control.ss(Acl[0], Bcl[0][:, None], np.vstack([Cy[0], Cu[0]]), np.array([[0.0], [Du[0]]]))

@@ -8,7 +8,7 @@
 ``lease``           the operator control :class:`~afm.service.security.Lease`
 ``operator_token``  the bearer token of control requests
 ``token_source``    where that token comes from (a file path or the setting), for messages
-``target``          the live-loop target (:class:`afm.targets.base.Target`), or None
+``target``          the live-loop target (:class:`afm.targets.target.Target`), or None
 ``events``          the :class:`~afm.service.live.EventHub` (loop events to clients and the audit log)
 ``writer``          the :class:`~afm.service.live.Writer` thread of the loop's store writes
 ``safety``          the executor of retract commands (its own threads: a flood of requests that
@@ -43,7 +43,7 @@ from afm.service.routers.loop import LOOP_DESIGN_KEY
 from afm.service.security import Lease, install_log_scrubber, prepare_data_folder, resolve_operator_token
 from afm.service.settings import Settings
 from afm.store import BUNDLED_DESIGN_ID, DesignMeta, Store, UnknownIdError
-from afm.targets.base import TargetOffline
+from afm.targets.target import TargetOffline
 
 DESCRIPTION = """Control service of the AFM robust hybrid controller.
 

@@ -59,8 +59,8 @@ from afm.simulation.config import SimConfig
 from afm.simulation.discrete import DiscreteController
 from afm.simulation.engine import Simulator
 from afm.targets import wire
-from afm.targets.base import TELEMETRY_COLUMNS, CommandRefused
 from afm.targets.sim import SimTarget
+from afm.targets.target import TELEMETRY_COLUMNS, CommandRefused
 from afm_shared.schemas import SWEEP_RECORDED_COLUMNS, DesignDocument
 
 log = logging.getLogger("afm.emulator")
@@ -197,7 +197,7 @@ class _Outbox:
 
 
 class _SweepForwarder:
-    """The :class:`afm.targets.base.SweepSink` of a sweep the backend started: batches blocks to its connection."""
+    """The :class:`afm.targets.target.SweepSink` of a sweep the backend started: batches blocks to its connection."""
 
     def __init__(self, session: _Session, sweep_id: str):
         self.session, self.sweep_id = session, sweep_id

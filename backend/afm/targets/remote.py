@@ -1,6 +1,6 @@
 """A loop target over TCP: the backend's side of ``afm-target/1`` (a real-time board, or the emulator).
 
-:class:`RemoteTarget` gives the service the same :class:`afm.targets.base.Target`
+:class:`RemoteTarget` gives the service the same :class:`afm.targets.target.Target`
 protocol as :class:`afm.targets.sim.SimTarget`; the loop itself runs on the
 target, at the target's rate. One background thread (the *link* thread)
 keeps the connection: connect, handshake, upload the design (discretised at
@@ -41,7 +41,7 @@ from afm.protocols.supervisor import RETRACT_PHASES
 from afm.simulation.discrete import discretise_controller
 from afm.simulation.probe import ProbeParams, load_probe
 from afm.targets import wire
-from afm.targets.base import CommandRefused, EventSource, LoopStats, SweepSink, TargetOffline, TelemetryRing
+from afm.targets.target import CommandRefused, EventSource, LoopStats, SweepSink, TargetOffline, TelemetryRing
 from afm_shared.schemas import DesignDocument, LoopState, SafetyLimits, SweepRequest, SwitchInfo
 
 log = logging.getLogger("afm.remote")

@@ -39,7 +39,7 @@ from afm.realtime import normal_scheduling, request_real_time
 from afm.simulation import kernel as kn
 from afm.simulation.config import SimConfig, load_sim_config
 from afm.simulation.engine import SimulationDiverged, Simulator
-from afm.targets.base import CommandRefused, EventSource, LoopStats, TelemetryRing
+from afm.targets.target import CommandRefused, EventSource, LoopStats, TelemetryRing
 from afm_shared.schemas import CONTROLLER_CODES, DesignDocument, LoopState, SafetyLimits, SweepRequest, SwitchInfo
 
 log = logging.getLogger("afm.targets.sim")
@@ -49,7 +49,7 @@ MIN_SLEEP_S = 1e-4
 
 
 def telemetry_rows(rows: np.ndarray) -> np.ndarray:
-    """Kernel records -> the columns of :data:`afm.targets.base.TELEMETRY_COLUMNS`."""
+    """Kernel records -> the columns of :data:`afm.targets.target.TELEMETRY_COLUMNS`."""
     return rows[:, [kn.C_T, kn.C_Z, kn.C_REF, kn.C_DF, kn.C_U, kn.C_CTRL, kn.C_PHASE, kn.C_FLAGS]]
 
 
@@ -59,7 +59,7 @@ Adapt = Callable[[Simulator], dict[str, float]]
 
 
 class SimTarget(EventSource):
-    """Simulated AFM behind the :class:`afm.targets.base.Target` protocol: the loop runner, paced to real time.
+    """Simulated AFM behind the :class:`afm.targets.target.Target` protocol: the loop runner, paced to real time.
 
     Parameters
     ----------

@@ -24,7 +24,7 @@ from afm.service.retract import (
     write_audit,
 )
 from afm.service.routers import CONTROL_ERRORS, NOT_FOUND, api_router
-from afm.targets.base import CommandRefused
+from afm.targets.target import CommandRefused
 from afm_shared.schemas import (
     ForceSetpointRequest,
     LandRequest,

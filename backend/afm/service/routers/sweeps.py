@@ -18,7 +18,7 @@ from afm.service.live import SweepRecorder
 from afm.service.methods import link_to
 from afm.service.routers import CONTROL_ERRORS, NOT_FOUND, api_router
 from afm.service.settings import Settings
-from afm.targets.base import CommandRefused
+from afm.targets.target import CommandRefused
 from afm_shared.schemas import SweepCreated, SweepRequest, SweepSummary
 
 router = api_router(prefix="/api/sweeps", tags=["sweeps"])

@@ -16,7 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from afm.documents import plain_data
 from afm.simulation.discrete import DiscreteController
-from afm.targets.base import TELEMETRY_COLUMNS
+from afm.targets.target import TELEMETRY_COLUMNS
 from afm.targets.wire import framing
 from afm_shared.schemas import SWEEP_RECORDED_COLUMNS, LoopState, SweepRequest
 from afm_shared.schemas.loop import SelectorPosition
@@ -329,7 +329,7 @@ class Error(_Msg):
 
 
 class Telemetry(_Msg):
-    """A block of consecutive loop samples, columnar (:data:`afm.targets.base.TELEMETRY_COLUMNS`).
+    """A block of consecutive loop samples, columnar (:data:`afm.targets.target.TELEMETRY_COLUMNS`).
 
     ``first_sample`` is the loop's index of the first row: a jump from the
     previous block's end is a gap, and ``dropped`` says how many samples the
@@ -353,7 +353,7 @@ class Telemetry(_Msg):
         return len(self.columns[TELEMETRY_COLUMNS[0]]) // framing.WIRE_DTYPE.itemsize
 
     def rows(self) -> np.ndarray:
-        """``(n, len(TELEMETRY_COLUMNS))`` rows, for :class:`afm.targets.base.TelemetryRing`."""
+        """``(n, len(TELEMETRY_COLUMNS))`` rows, for :class:`afm.targets.target.TelemetryRing`."""
         return np.column_stack([framing.unpack_array(self.columns[c]) for c in TELEMETRY_COLUMNS])
 
     @classmethod

@@ -16,8 +16,8 @@ from common import timed, write
 from afm.blas_threads import THREAD_VARIABLES
 from afm.design import controller_from_doc, load_design, model_from_doc, models_from_doc
 from afm.model.controller import closed_loop
-from afm.protocols import load_protocol
-from afm.protocols.runs import run_protocol
+from afm.plans import load_plan
+from afm.plans.runs import run_plan
 from afm.simulation.config import load_sim_config
 from afm.simulation.engine import Simulator
 
@@ -93,9 +93,9 @@ def main(quick: bool = False) -> dict:
     sim.advance(1000)
     one_second = timed(lambda: sim.advance(50_000), repeat=3 if quick else 10)
     grid = list(models_from_doc(design))
-    proto = load_protocol("protocol-i")
+    proto = load_plan("protocol-i")
     protocol_i = timed(
-        lambda: [run_protocol(design, proto, m, cfg.linear(), decimation=10) for m in grid], repeat=1 if quick else 3
+        lambda: [run_plan(design, proto, m, cfg.linear(), decimation=10) for m in grid], repeat=1 if quick else 3
     )
     # the same linear closed loop (c1 on the nominal model, 0.1 s step): our loop vs python-control
     horizon = 0.1

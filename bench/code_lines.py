@@ -4,7 +4,8 @@ Code lines are the lines holding a token other than a comment, a docstring or
 nothing: what a change of layout (imports, docstrings, formatting) does not move.
 
 Usage: ``python bench/code_lines.py REV PATH [PATH ...]``, e.g.
-``python bench/code_lines.py 8fb44fb backend/afm/targets backend/afm/protocols/supervisor.py``.
+``python bench/code_lines.py HEAD backend/afm/targets backend/afm/plans/supervisor.py`` (the supervisor was
+``backend/afm/protocols/supervisor.py`` before the plans were named so).
 """
 
 from __future__ import annotations

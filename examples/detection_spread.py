@@ -17,25 +17,25 @@ import argparse
 import numpy as np
 
 from afm.design.document import load_design
-from afm.protocols.plan import Scenario, load_protocol
-from afm.protocols.runs import config_for_run, run_protocol
+from afm.plans.plan import Scenario, load_plan
+from afm.plans.runs import config_for_run, run_plan
 from afm.simulation.config import load_sim_config
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=300)
-    ap.add_argument("--seed", type=int, default=1, help="base seed (run i uses afm.protocols.runs.run_seed)")
+    ap.add_argument("--seed", type=int, default=1, help="base seed (run i uses afm.plans.runs.run_seed)")
     args = ap.parse_args()
     if args.runs < 1:
         raise SystemExit("--runs must be at least 1")
     design = load_design()
-    protocol = load_protocol("protocol-iii")
+    protocol = load_plan("protocol-iii")
     protocol = protocol.model_copy(update={"scenario": Scenario(initial_gap_m=1e-6, probe=True)})
     config = load_sim_config().model_copy(update={"seed": args.seed})
     first_gaps, retried = [], 0
     for i in range(args.runs):
-        res, _ = run_protocol(design, protocol, None, config_for_run(config, i), max_time_s=200)
+        res, _ = run_plan(design, protocol, None, config_for_run(config, i), max_time_s=200)
         gaps = [e["detail"]["sim_gap_m"] for e in res.events if e["kind"] == "contact_detected"]
         retried += len(gaps) > 1
         first_gaps.append(gaps[0] if gaps else np.nan)

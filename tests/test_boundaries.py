@@ -46,9 +46,9 @@ def test_the_numerical_floors_import_only_downward():
 
 
 def test_the_supervisor_knows_the_loop_only_through_its_seam():
-    # afm.protocols.loop is the one door: the supervisor runs plans on any Loop, not on the simulator's insides;
-    # the synthesis it needs (the PID tuning) runs in afm.protocols.tuning, off the loop thread
+    # afm.plans.loop is the one door: the supervisor runs plans on any Loop, not on the simulator's insides;
+    # the synthesis it needs (the PID tuning) runs in afm.plans.tuning, off the loop thread
     path = ROOT / "backend" / "afm" / "protocols" / "supervisor.py"
     found = [m for p, m in _imports(path.parent) if p == path]
-    assert "afm.protocols.loop" in found
+    assert "afm.plans.loop" in found
     assert not [m for m in found if m.startswith(("afm.simulation", "afm.targets", "afm.synthesis"))], found

@@ -10,7 +10,7 @@ Nanoscale" (IEEE/ASME T-Mech). Sub-packages follow the data flow:
 ``afm.analysis``    batched closed-loop analysis (steps, margins)
 ``afm.design``      the design document: spec in, JSON out
 ``afm.simulation``  the simulated AFM: compiled hybrid loop, probe, PLL, crash guard
-``afm.protocols``   plans (experiment procedures as data) and the supervisor that runs them
+``afm.plans``   plans (experiment procedures as data) and the supervisor that runs them
 ``afm.targets``     the live loop: simulated, emulated, or a board over the wire
 ``afm.service``     the FastAPI backend
 
@@ -35,8 +35,8 @@ if TYPE_CHECKING:  # the heavy imports happen in the functions: ``import afm`` s
     from afm.analysis.step import StepAnalysis
     from afm.design.hybrid import HybridController
     from afm.model import Controller, ModelSet, PlantModel
-    from afm.protocols.plan import Protocol
-    from afm.protocols.supervisor import RunResult
+    from afm.plans.plan import Plan
+    from afm.plans.supervisor import RunResult
     from afm.simulation.config import SimConfig
     from afm_shared.schemas import DesignDocument, DesignSpec
 
@@ -145,7 +145,7 @@ def analyse(
 
 
 def simulate(
-    protocol: str | Protocol = "protocol-ii",
+    protocol: str | Plan = "protocol-ii",
     design_doc: DesignDocument | HybridController | None = None,
     *,
     model: PlantModel | None = None,
@@ -157,7 +157,7 @@ def simulate(
 
     Parameters
     ----------
-    protocol : str or Protocol
+    protocol : str or Plan
         A bundled plan (``"protocol-i"``, ``"protocol-ii"``, ``"protocol-iii"``),
         a path to an ``afm-protocol/1`` file, or a plan object.
     design_doc : DesignDocument or HybridController, optional
@@ -188,14 +188,14 @@ def simulate(
     ('done', False)
     """
     from afm.design import load_design
-    from afm.protocols import load_protocol
-    from afm.protocols.runs import run_protocol
+    from afm.plans import load_plan
+    from afm.plans.runs import run_plan
     from afm.simulation.config import load_sim_config
 
     doc = design_doc if design_doc is not None else load_design()
-    plan = load_protocol(protocol) if isinstance(protocol, str) else protocol
+    plan = load_plan(protocol) if isinstance(protocol, str) else protocol
     cfg = config if config is not None else load_sim_config()
-    return run_protocol(doc, plan, model, cfg, max_time_s=max_time_s, controllers=controllers)
+    return run_plan(doc, plan, model, cfg, max_time_s=max_time_s, controllers=controllers)
 
 
 def sweep(
@@ -239,7 +239,7 @@ def sweep(
         Path("curve.csv").write_text(csv)
     """
     from afm.design import load_design
-    from afm.protocols.runs import land_and_sweep
+    from afm.plans.runs import land_and_sweep
     from afm.simulation.config import load_sim_config
     from afm_shared.schemas import SweepRequest
 

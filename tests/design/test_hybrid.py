@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from afm.design import HybridController, load_design, model_from_doc
-from afm.protocols import load_protocol
-from afm.protocols.supervisor import Supervisor
+from afm.plans import load_plan
+from afm.plans.supervisor import Supervisor
 from afm.simulation import Simulator
 from afm.synthesis.pid import tune_force_pid
 
@@ -64,7 +64,7 @@ def test_the_force_pid_is_tuned_on_the_controller_2_that_runs(hybrid):
     # the PID drives controller 2's reference: a c2 changed by hand changes the loop the PID is tuned on
     doc, mine = hybrid.document, _half_gain(hybrid)
     sim = Simulator(mine)
-    run = Supervisor(sim, load_protocol("protocol-iii"), stop_before_force=True, keep_records=False).run(400.0)
+    run = Supervisor(sim, load_plan("protocol-iii"), stop_before_force=True, keep_records=False).run(400.0)
     tuned = next(e["detail"] for e in run.events if "PID tuned" in e["message"])
     fp = doc.spec.force_pid
 

@@ -13,11 +13,11 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from afm.protocols import load_protocol, parse_protocol
-from afm.protocols.plan import Protocol
-from afm.protocols.runs import land, run_protocol
-from afm.protocols.supervisor import RunResult, Supervisor
-from afm.protocols.sweep import sweep_center, sweep_protocol
+from afm.plans import load_plan, parse_plan
+from afm.plans.plan import Plan
+from afm.plans.runs import land, run_plan
+from afm.plans.supervisor import RunResult, Supervisor
+from afm.plans.sweep import sweep_center, sweep_plan
 from afm.simulation import kernel as kn
 from afm.simulation.config import FaultCfg, SimConfig, load_sim_config
 from afm.simulation.engine import Simulator
@@ -32,11 +32,11 @@ def with_faults(config: SimConfig, *faults: dict) -> SimConfig:
     return config.model_copy(update={"faults": [FaultCfg(**f) for f in faults]})
 
 
-def protocol_iii_from(gap_m: float) -> Protocol:
+def protocol_iii_from(gap_m: float) -> Plan:
     """Protocol III (woodpecker approach, landing, PID tuning, 3 s of force control) from ``gap_m``."""
-    raw = load_protocol("protocol-iii").model_dump(mode="json")
+    raw = load_plan("protocol-iii").model_dump(mode="json")
     raw["scenario"]["initial_gap_m"] = gap_m
-    return parse_protocol(raw)
+    return parse_plan(raw)
 
 
 def phase_window(res: RunResult, phase: str) -> tuple[float, float]:
@@ -72,7 +72,7 @@ def landed_sweep(design, config: SimConfig) -> SweepRun:
     assert landing.state == "landed", landing.message
     center = sweep_center(SWEEP, landing.threshold_z, sim.fine_travel)
     sim.reset_min_gap()
-    res = Supervisor(sim, sweep_protocol(SWEEP, center, sim.z_ref_m)).run()
+    res = Supervisor(sim, sweep_plan(SWEEP, center, sim.z_ref_m)).run()
     return SweepRun(sim, landing, res, sim.min_gap_m)
 
 
@@ -100,7 +100,7 @@ def hard_contact_m(marks) -> float:
 
 @pytest.fixture(scope="session")
 def protocol_ii():
-    return load_protocol("protocol-ii")
+    return load_plan("protocol-ii")
 
 
 @pytest.fixture(scope="session")
@@ -111,14 +111,14 @@ def protocol_iii():
 
 @pytest.fixture(scope="session")
 def landing_baseline(paper_design, protocol_ii, sim_config) -> RunResult:
-    res, _ = run_protocol(paper_design, protocol_ii, None, sim_config)
+    res, _ = run_plan(paper_design, protocol_ii, None, sim_config)
     assert res.state == "done", res.message
     return res
 
 
 @pytest.fixture(scope="session")
 def force_baseline(paper_design, protocol_iii, sim_config) -> RunResult:
-    res, _ = run_protocol(paper_design, protocol_iii, None, sim_config)
+    res, _ = run_plan(paper_design, protocol_iii, None, sim_config)
     assert res.state == "done" and res.protocol == "protocol-iii", res.message
     return res
 

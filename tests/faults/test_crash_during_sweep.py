@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from afm.protocols.sweep import read_sweep_csv
+from afm.plans.sweep import read_sweep_csv
 from afm.service.live import BLOCK_SAMPLES
 from tests.targets.conftest import service, wait_for
 

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from afm.protocols.runs import run_protocol
-from afm.protocols.supervisor import Supervisor
+from afm.plans.runs import run_plan
+from afm.plans.supervisor import Supervisor
 from afm.simulation import kernel as kn
 from afm.simulation.engine import SensorSupervision, Simulator
 from tests.faults.conftest import after, landed_sweep, phase_at, protocol_iii_from, with_faults
@@ -67,7 +67,7 @@ def scenario(paper_design, sim_config, protocol_ii, protocol_iii, fault_times, l
         if where == "sweep":
             res = landed_sweep(paper_design, config).result
         else:
-            res, _ = run_protocol(paper_design, protocol_ii if where == "landing" else protocol_iii, None, config)
+            res, _ = run_plan(paper_design, protocol_ii if where == "landing" else protocol_iii, None, config)
         assert np.all(np.isfinite(res.records)), "an invalid reading must never reach the record as NaN"
         return outcome(res, t0)
 
@@ -255,7 +255,7 @@ def test_a_detection_the_characterisation_cannot_confirm_is_retried_and_the_tip_
     The particle stays 2 s: the crash guard slows the tip to 61 nm/s where it is first felt (1.4 s), and the plan's
     detection (-0.1 Hz held 50 ms) comes 0.6 s later, 45 nm further; one gone by 1.7 s is never detected."""
     config = with_faults(sim_config, {"kind": "dust_particle", "start_s": 0.3, "duration_s": 2.0, "magnitude": 300e-9})
-    res, _ = run_protocol(paper_design, protocol_iii_from(1e-6), None, config)
+    res, _ = run_plan(paper_design, protocol_iii_from(1e-6), None, config)
     kinds = [e["kind"] for e in res.events if e["kind"] not in ("protocol_phase", "switch")]
     assert res.state == "done", res.message
     assert kinds[:4] == ["contact_detected", "limit_hit", "contact_detected", "contact_threshold"], kinds
@@ -285,7 +285,7 @@ def test_an_amplifier_clamped_during_the_approach_trips_on_saturation(paper_desi
                                                                      hard_contact_m):  # fmt: skip
     """Capped at 20 V from the start, the stage never reaches the sample: after 0.1 s at the cap, retracted."""
     config = with_faults(sim_config, {"kind": "amplifier_clamp", "start_s": 0.0, "duration_s": 5.0, "magnitude": 20.0})
-    res, _ = run_protocol(paper_design, protocol_ii, None, config)
+    res, _ = run_plan(paper_design, protocol_ii, None, config)
     out = outcome(res, 0.0)
     hit = tripped(out, "saturation")
     # held at the cap from the first sample of the last stretch of saturated samples before the trip

@@ -17,8 +17,8 @@ from pydantic import ValidationError
 from afm.design import default_design_path, load_preset, parse_design, parse_spec
 from afm.errors import AFMError
 from afm.model import default_actuator_path, parse_actuator
-from afm.protocols import load_protocol, parse_protocol
-from afm.protocols.sweep import read_sweep_csv
+from afm.plans import load_plan, parse_plan
+from afm.plans.sweep import read_sweep_csv
 from afm.simulation.config import default_sim_path, parse_sim_config
 from afm_shared.schemas import SweepRequest
 
@@ -64,7 +64,7 @@ def mutations(base: dict):
 
 SPEC = load_preset("paper").model_dump(mode="json")
 ACTUATOR = json.loads(default_actuator_path().read_text())
-PROTOCOL = load_protocol("protocol-iii").model_dump(mode="json")
+PROTOCOL = load_plan("protocol-iii").model_dump(mode="json")
 SIM = json.loads(default_sim_path().read_text())
 
 
@@ -99,7 +99,7 @@ def test_actuator_model_file(doc):
 @given(mutations(PROTOCOL))
 def test_protocol_definition(doc):
     try:
-        p = parse_protocol(doc)
+        p = parse_plan(doc)
     except AFMError as exc:
         assert str(exc)
         return
@@ -165,7 +165,7 @@ def test_uploaded_design_file(key, value):
 
 @pytest.mark.parametrize("bad", ["", "{", "[]", "null", '{"format": 3}', "\x00\xff"])
 def test_unreadable_documents_are_refused_by_every_parser(bad):
-    for parser in (parse_spec, parse_actuator, parse_protocol, parse_sim_config, parse_design):
+    for parser in (parse_spec, parse_actuator, parse_plan, parse_sim_config, parse_design):
         try:
             raw = json.loads(bad)
         except (ValueError, UnicodeDecodeError):

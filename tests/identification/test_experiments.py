@@ -26,8 +26,8 @@ from afm.identification.experiments import PLAN, records_from_samples, run_on_si
 from afm.identification.records import IdentificationError
 from afm.model.actuator import load_actuator
 from afm.model.plant import ModelSet, actuator_model
-from afm.protocols.plan import Excitation, ProtocolError, load_protocol, parse_protocol
-from afm.protocols.supervisor import Supervisor, sim_margins
+from afm.plans.plan import Excitation, PlanError, load_plan, parse_plan
+from afm.plans.supervisor import Supervisor, sim_margins
 from afm.simulation.config import load_sim_config
 from afm.simulation.engine import Simulator
 from tests.targets.conftest import clean_env, emulator, service
@@ -123,7 +123,7 @@ def test_a_sample_within_the_range_stops_the_experiments_before_any_excitation_a
     config = load_sim_config()
     config = config.model_copy(update={"sample": config.sample.model_copy(update={"initial_gap_m": 0.5e-6})})
     sim = Simulator(load_design(), config=config)
-    run = Supervisor(sim, load_protocol(PLAN)).run()
+    run = Supervisor(sim, load_plan(PLAN)).run()
     visited = [e["detail"].get("phase") for e in run.events if e["kind"] == "protocol_phase"]
     assert "too-close" in visited and "dynamics" not in visited, visited
     assert not sim_margins(sim)["touched"] and sim_margins(sim)["margin_m"] > 0, sim_margins(sim)
@@ -145,7 +145,7 @@ def test_a_record_with_samples_lost_is_refused_not_fitted(tmp_path):
     recs, _ = run_on_simulator(load_sim_config(), load_design(), tmp_path / "whole")
     assert [r.experiment for r in recs] == ["dynamics", "hysteresis"]
     sim = Simulator(load_design())
-    run = Supervisor(sim, load_protocol(PLAN)).run()
+    run = Supervisor(sim, load_plan(PLAN)).run()
     r = run.records
     from afm.simulation import kernel as kn
 
@@ -187,21 +187,21 @@ def test_the_excitation_reaches_the_stage_and_a_retract_stops_it():
     ],
 )
 def test_a_bad_excitation_is_refused_naming_it(excitation, message):
-    raw = load_protocol(PLAN).model_dump(mode="json")
+    raw = load_plan(PLAN).model_dump(mode="json")
     phase = next(p for p in raw["phases"] if p["name"] == "dynamics")
     phase["excitation"] = {"kind": "multisine", **excitation}
-    with pytest.raises(ProtocolError, match=message):
-        parse_protocol(raw, "plan")
+    with pytest.raises(PlanError, match=message):
+        parse_plan(raw, "plan")
 
 
 def test_an_excitation_beyond_the_loops_nyquist_or_on_force_control_is_refused():
-    with pytest.raises(ProtocolError, match="at or above the loop's Nyquist frequency 25000 Hz"):
+    with pytest.raises(PlanError, match="at or above the loop's Nyquist frequency 25000 Hz"):
         Excitation(rms_v=1.0, f_min_hz=20.0, f_max_hz=30_000.0).waveform(2e-5)
-    raw = load_protocol("protocol-iii").model_dump(mode="json")
+    raw = load_plan("protocol-iii").model_dump(mode="json")
     force = next(p for p in raw["phases"] if p["controller"] == "force")
     force["excitation"] = {"rms_v": 1.0, "f_min_hz": 20.0, "f_max_hz": 1e3}
-    with pytest.raises(ProtocolError, match="force-control phase cannot carry an excitation"):
-        parse_protocol(raw, "plan")
+    with pytest.raises(PlanError, match="force-control phase cannot carry an excitation"):
+        parse_plan(raw, "plan")
 
 
 def test_the_experiments_refuse_to_start_unless_the_tip_is_retracted(tmp_path):
@@ -252,10 +252,10 @@ def test_identify_refuses_bad_options_naming_them(args, message, tmp_path):
 
 
 def test_a_plan_whose_excitation_the_loop_cannot_sample_is_refused_before_it_runs():
-    raw = load_protocol(PLAN).model_dump(mode="json")
+    raw = load_plan(PLAN).model_dump(mode="json")
     next(p for p in raw["phases"] if p["name"] == "dynamics")["excitation"]["f_max_hz"] = 30_000.0
-    plan = parse_protocol(raw, "plan")  # valid as data: the rate is the loop's
+    plan = parse_plan(raw, "plan")  # valid as data: the rate is the loop's
     sim = Simulator(load_design())  # 50 kHz: Nyquist 25 kHz
-    with pytest.raises(ProtocolError, match="at or above the loop's Nyquist frequency 25000 Hz"):
+    with pytest.raises(PlanError, match="at or above the loop's Nyquist frequency 25000 Hz"):
         Supervisor(sim, plan)
     assert sim.time_s == 0.0  # nothing ran

@@ -10,7 +10,7 @@ import pytest
 
 from afm.design import load_design
 from afm.design.document import controller_from_doc
-from afm.protocols.loop import Loop
+from afm.plans.loop import Loop
 from afm.simulation.engine import Simulator
 
 

@@ -14,20 +14,20 @@ from importlib import resources
 import pytest
 
 from afm.design import load_design
-from afm.protocols.plan import LEGACY_MODES, PhaseMode, ProtocolError, load_protocol, parse_protocol, preset_protocols
-from afm.protocols.supervisor import RETRACT_PHASES
-from afm.protocols.sweep import sweep_protocol
+from afm.plans.plan import LEGACY_MODES, PhaseMode, PlanError, load_plan, parse_plan, preset_plans
+from afm.plans.supervisor import RETRACT_PHASES
+from afm.plans.sweep import sweep_plan
 from afm.targets.sim import SimTarget
 from afm_shared.schemas import SweepRequest
 from afm_shared.schemas.loop import LoopMode, LoopState
 
 
 def _raw(name: str) -> dict:
-    return json.loads(load_protocol(name).model_dump_json(exclude_none=True))
+    return json.loads(load_plan(name).model_dump_json(exclude_none=True))
 
 
 def test_every_bundled_plan_declares_the_mode_of_each_phase_in_its_file():
-    for name in preset_protocols():
+    for name in preset_plans():
         raw = json.loads((resources.files("afm") / "data" / "protocols" / f"{name}.json").read_text())
         assert all("mode" in ph for ph in raw["phases"]), name  # in the file, not filled in by the migration
 
@@ -43,7 +43,7 @@ def test_the_supervisors_retracts_and_the_sweep_declare_their_modes():
         "retracted": "retracted",
         "sensor-withdraw": "retracting",
     }
-    sweep = sweep_protocol(SweepRequest(omega_rad_s=5.0, range_m=200e-9, cycles=1), 0.9e-6, 1.0e-6)
+    sweep = sweep_plan(SweepRequest(omega_rad_s=5.0, range_m=200e-9, cycles=1), 0.9e-6, 1.0e-6)
     assert [(p.name, p.mode) for p in sweep.phases] == [
         ("move", "sweeping"),
         ("sweep", "sweeping"),
@@ -58,7 +58,7 @@ def test_a_file_written_before_modes_is_migrated_to_the_modes_the_bundled_plan_d
     old = json.loads(json.dumps(declared))
     for ph in old["phases"]:
         del ph["mode"]
-    assert [p.mode for p in parse_protocol(old).phases] == [ph["mode"] for ph in declared["phases"]]
+    assert [p.mode for p in parse_plan(old).phases] == [ph["mode"] for ph in declared["phases"]]
 
 
 def test_a_phase_the_migration_does_not_know_must_declare_its_mode():
@@ -66,14 +66,14 @@ def test_a_phase_the_migration_does_not_know_must_declare_its_mode():
     raw["phases"][1]["name"] = "my-approach"
     raw["phases"][0]["exits"][0]["next"] = "my-approach"
     del raw["phases"][1]["mode"]
-    with pytest.raises(ProtocolError, match=r"'my-approach' declare no mode.*one of approaching, landing"):
-        parse_protocol(raw)
+    with pytest.raises(PlanError, match=r"'my-approach' declare no mode.*one of approaching, landing"):
+        parse_plan(raw)
     raw["phases"][1]["mode"] = "crashed"
-    with pytest.raises(ProtocolError, match="mode"):
-        parse_protocol(raw)
+    with pytest.raises(PlanError, match="mode"):
+        parse_plan(raw)
     raw["phases"][1]["mode"] = "fault"  # the loop's own: no plan declares it
-    with pytest.raises(ProtocolError, match="mode"):
-        parse_protocol(raw)
+    with pytest.raises(PlanError, match="mode"):
+        parse_plan(raw)
 
 
 def _wait(target: SimTarget, pred, timeout_s: float = 60.0) -> LoopState:

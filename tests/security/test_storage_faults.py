@@ -17,7 +17,7 @@ import httpx
 import pytest
 from websockets.sync.client import connect
 
-from afm.protocols.sweep import read_sweep_csv
+from afm.plans.sweep import read_sweep_csv
 from afm.service.live import EventHub, Writer
 from afm.service.retract import write_audit
 from afm.store import Store

@@ -41,7 +41,7 @@ from afm.design import load_preset, load_spec, preset_names
 from afm.design.build import spec_actuator
 from afm.errors import ModelFileError
 from afm.model.actuator import actuator_names, default_actuator_path, parse_actuator
-from afm.protocols.sweep import detrend, read_sweep_csv, write_sweep_csv
+from afm.plans.sweep import detrend, read_sweep_csv, write_sweep_csv
 from afm.simulation.probe import load_probe
 from afm.store import Store
 from afm_shared.schemas import SWEEP_CSV_COLUMNS, ActuatorName, PresetName

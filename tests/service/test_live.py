@@ -18,7 +18,7 @@ import httpx
 import pytest
 import websockets
 
-from afm.protocols.sweep import read_sweep_csv
+from afm.plans.sweep import read_sweep_csv
 from afm_shared.schemas import SweepRequest
 from tests.aio import run_in_own_loop
 from tests.service.conftest import SIM_SPEED, serve_cli, wait_loop

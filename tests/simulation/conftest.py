@@ -107,16 +107,16 @@ def _protocol_ii_grid_runs(design, config) -> list[dict]:
     import numpy as np
 
     from afm.design.document import models_from_doc
-    from afm.protocols import load_protocol
-    from afm.protocols.runs import run_protocol, run_seed
+    from afm.plans import load_plan
+    from afm.plans.runs import run_plan, run_seed
     from afm.simulation import kernel as kn
     from tests.parallel import map_runs
 
-    protocol, drift_hz_per_s = load_protocol("protocol-ii"), load_probe().drift_hz_per_s
+    protocol, drift_hz_per_s = load_plan("protocol-ii"), load_probe().drift_hz_per_s
 
     def one(i, model):
         run_cfg = config.model_copy(update={"seed": run_seed(1, i)})
-        res, summary = run_protocol(design, protocol, model, run_cfg)
+        res, summary = run_plan(design, protocol, model, run_cfg)
         r = res.records
         return {
             "label": model.label(),

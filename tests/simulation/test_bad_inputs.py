@@ -11,9 +11,9 @@ import pytest
 
 from afm.design import load_design
 from afm.errors import DesignFileError, ModelFileError
-from afm.protocols import ProtocolError, load_protocol, parse_protocol, preset_protocols
-from afm.protocols.runs import run_protocol
-from afm.protocols.supervisor import Supervisor
+from afm.plans import PlanError, load_plan, parse_plan, preset_plans
+from afm.plans.runs import run_plan
+from afm.plans.supervisor import Supervisor
 from afm.simulation import kernel as kn
 from afm.simulation.config import load_sim_config, parse_sim_config
 from afm.simulation.engine import Simulator
@@ -36,41 +36,41 @@ _DELETE = object()
 
 @pytest.fixture(scope="module")
 def p2_raw():
-    return load_protocol("protocol-ii").model_dump(mode="json")
+    return load_plan("protocol-ii").model_dump(mode="json")
 
 
 # --- protocols ------------------------------------------------------------------------------------------------
 
 
 def test_the_presets_are_the_papers_three_protocols():
-    assert preset_protocols() == ["protocol-i", "protocol-ii", "protocol-iii"]
-    for name in preset_protocols():
-        assert load_protocol(name).name == name
+    assert preset_plans() == ["protocol-i", "protocol-ii", "protocol-iii"]
+    for name in preset_plans():
+        assert load_plan(name).name == name
 
 
 def test_an_unknown_protocol_is_refused_with_the_choices(tmp_path):
-    with pytest.raises(ProtocolError, match="unknown protocol 'protocol-iv'; presets: protocol-i, protocol-ii"):
-        load_protocol("protocol-iv")
-    with pytest.raises(ProtocolError, match="does not exist"):
-        load_protocol(tmp_path / "mine.json")
+    with pytest.raises(PlanError, match="unknown protocol 'protocol-iv'; presets: protocol-i, protocol-ii"):
+        load_plan("protocol-iv")
+    with pytest.raises(PlanError, match="does not exist"):
+        load_plan(tmp_path / "mine.json")
     bad = tmp_path / "bad.json"
     bad.write_text("{")
-    with pytest.raises(ProtocolError, match="cannot read protocol file"):
-        load_protocol(bad)
+    with pytest.raises(PlanError, match="cannot read protocol file"):
+        load_plan(bad)
     bad.write_text("[1, 2]")
-    with pytest.raises(ProtocolError, match="must be a JSON object"):
-        load_protocol(bad)
+    with pytest.raises(PlanError, match="must be a JSON object"):
+        load_plan(bad)
 
 
 def test_a_users_protocol_file_runs_like_a_preset(tmp_path, p2_raw):
     path = tmp_path / "mine.json"
     path.write_text(json.dumps({**p2_raw, "name": "mine"}))
-    assert load_protocol(path).name == "mine"
+    assert load_plan(path).name == "mine"
 
 
 def test_unknown_phases_are_refused(p2_raw):
-    p = parse_protocol(p2_raw)
-    with pytest.raises(ProtocolError, match="unknown phase 'landing'"):
+    p = parse_plan(p2_raw)
+    with pytest.raises(PlanError, match="unknown phase 'landing'"):
         p.phase("landing")
     cases = [
         (("start",), "landing", "start phase 'landing' is not defined"),
@@ -78,11 +78,11 @@ def test_unknown_phases_are_refused(p2_raw):
         (("phases", 1, "name"), "approach", "phase names must be unique"),
     ]
     for path, value, message in cases:
-        with pytest.raises(ProtocolError, match=message):
-            parse_protocol(_mutated(p2_raw, path, value))
+        with pytest.raises(PlanError, match=message):
+            parse_plan(_mutated(p2_raw, path, value))
     raw = _mutated(p2_raw, ("phases", 0, "actions"), [{"action": "tune_pid", "from_phases": ["nowhere"]}])
-    with pytest.raises(ProtocolError, match="action uses unknown phase 'nowhere'"):
-        parse_protocol(raw)
+    with pytest.raises(PlanError, match="action uses unknown phase 'nowhere'"):
+        parse_plan(raw)
 
 
 @pytest.mark.parametrize(
@@ -112,26 +112,26 @@ def test_unknown_phases_are_refused(p2_raw):
     ],
 )
 def test_a_bad_protocol_parameter_is_named(p2_raw, path, value, named):
-    with pytest.raises(ProtocolError, match=named) as err:
-        parse_protocol(_mutated(p2_raw, path, value), "mine.json")
+    with pytest.raises(PlanError, match=named) as err:
+        parse_plan(_mutated(p2_raw, path, value), "mine.json")
     assert str(err.value).startswith("mine.json: ")
 
 
 def test_bad_ramps_and_force_phases_are_refused(p2_raw):
     ramp = {"kind": "ramp", "end": 0.0, "rate_m_per_s": 0.0}
-    with pytest.raises(ProtocolError, match="non-zero rate"):
-        parse_protocol(_mutated(p2_raw, ("phases", 2, "reference"), ramp))
-    with pytest.raises(ProtocolError, match="rate_m_per_s"):
-        parse_protocol(_mutated(p2_raw, ("phases", 2, "reference"), {**ramp, "rate_m_per_s": 10.0}))
+    with pytest.raises(PlanError, match="non-zero rate"):
+        parse_plan(_mutated(p2_raw, ("phases", 2, "reference"), ramp))
+    with pytest.raises(PlanError, match="rate_m_per_s"):
+        parse_plan(_mutated(p2_raw, ("phases", 2, "reference"), {**ramp, "rate_m_per_s": 10.0}))
     force = {"name": "force", "controller": "force", "setpoint_hz": math.nan}
     good = {**ramp, "rate_m_per_s": -1e-7}
-    parse_protocol(_mutated(p2_raw, ("phases", 2, "reference"), good))
-    with pytest.raises(ProtocolError, match="setpoint_hz"):
-        parse_protocol(_mutated(p2_raw, ("phases", 2), force))
-    with pytest.raises(ProtocolError, match="needs setpoint_hz"):
-        parse_protocol(_mutated(p2_raw, ("phases", 2), {**force, "setpoint_hz": None}))
-    with pytest.raises(ProtocolError, match="takes its reference from the PID"):
-        parse_protocol(_mutated(p2_raw, ("phases", 2), {**force, "setpoint_hz": -0.2, "reference": good}))
+    parse_plan(_mutated(p2_raw, ("phases", 2, "reference"), good))
+    with pytest.raises(PlanError, match="setpoint_hz"):
+        parse_plan(_mutated(p2_raw, ("phases", 2), force))
+    with pytest.raises(PlanError, match="needs setpoint_hz"):
+        parse_plan(_mutated(p2_raw, ("phases", 2), {**force, "setpoint_hz": None}))
+    with pytest.raises(PlanError, match="takes its reference from the PID"):
+        parse_plan(_mutated(p2_raw, ("phases", 2), {**force, "setpoint_hz": -0.2, "reference": good}))
 
 
 @pytest.mark.parametrize(
@@ -148,22 +148,20 @@ def test_bad_ramps_and_force_phases_are_refused(p2_raw):
 def test_a_reference_outside_the_fine_travel_is_refused_before_anything_runs(
     p2_raw, paper_design, sim_default, fine_travel, reference
 ):
-    p = parse_protocol(_mutated(p2_raw, ("phases", 0, "reference"), reference))
-    with pytest.raises(
-        ProtocolError, match=r"phase 'approach': reference .* nm is outside the fine travel 0\.\.1500 nm"
-    ):
+    p = parse_plan(_mutated(p2_raw, ("phases", 0, "reference"), reference))
+    with pytest.raises(PlanError, match=r"phase 'approach': reference .* nm is outside the fine travel 0\.\.1500 nm"):
         p.check_travel(fine_travel)
     sim = Simulator(paper_design, config=sim_default)
-    with pytest.raises(ProtocolError, match="outside the fine travel"):
+    with pytest.raises(PlanError, match="outside the fine travel"):
         Supervisor(sim, p)
     assert sim.time_s == 0.0
-    with pytest.raises(ProtocolError, match="outside the fine travel"):
-        run_protocol(paper_design, p, None, sim_default)
+    with pytest.raises(PlanError, match="outside the fine travel"):
+        run_plan(paper_design, p, None, sim_default)
 
 
 def test_the_presets_stay_inside_the_fine_travel(fine_travel):
-    for name in preset_protocols():
-        load_protocol(name).check_travel(fine_travel)
+    for name in preset_plans():
+        load_plan(name).check_travel(fine_travel)
 
 
 # --- simulation settings --------------------------------------------------------------------------------------
@@ -237,7 +235,7 @@ def test_a_design_file_of_the_wrong_shape_is_refused(tmp_path, paper_design, cha
 
 
 def test_a_diverging_protocol_run_is_reported_and_keeps_only_finite_samples(unstable_design, sim_linear):
-    res, summary = run_protocol(unstable_design, load_protocol("protocol-ii"), None, sim_linear)
+    res, summary = run_plan(unstable_design, load_plan("protocol-ii"), None, sim_linear)
     assert res.state == summary["final_state"] == "diverged"
     assert "non-finite" in summary["message"] and "c2 online" in summary["message"]
     assert res.records.shape[0] > 0 and np.all(np.isfinite(res.records))

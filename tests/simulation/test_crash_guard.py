@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from afm.model import sample_box
-from afm.protocols.plan import load_protocol, parse_protocol
-from afm.protocols.runs import run_protocol, run_seed
+from afm.plans.plan import load_plan, parse_plan
+from afm.plans.runs import run_plan, run_seed
 from afm.simulation import kernel as kn
 from afm.simulation.engine import Simulator
 from afm.simulation.guard import CrashGuard, delta_f_estimator
@@ -32,20 +32,20 @@ pytestmark = pytest.mark.xdist_group("crash-guard")
 
 def without_contact_exit(name: str, **scenario) -> object:
     """The bundled protocol with every Delta-f exit deeper than -0.2 Hz taken out (the contact threshold)."""
-    raw = json.loads(load_protocol(name).model_dump_json(exclude_none=True))
+    raw = json.loads(load_plan(name).model_dump_json(exclude_none=True))
     for ph in raw["phases"]:
         ph["exits"] = [
             e for e in ph["exits"] if not (e["when"]["signal"].startswith("delta_f") and e["when"]["value"] < -0.2)
         ]
     raw["scenario"].update(scenario)
     raw["name"] = f"{name}-without-contact-exit"
-    return parse_protocol(raw)
+    return parse_plan(raw)
 
 
 def with_scenario(name: str, **scenario) -> object:
-    raw = json.loads(load_protocol(name).model_dump_json(exclude_none=True))
+    raw = json.loads(load_plan(name).model_dump_json(exclude_none=True))
     raw["scenario"].update(scenario)
-    return parse_protocol(raw)
+    return parse_plan(raw)
 
 
 #: samples per record: the margins come from the loop's own minimum of the true gap, sample by sample, so a
@@ -58,7 +58,7 @@ def run_on(design, protocol, models, cfg, base_seed=1, max_time_s=120.0):
 
     def one(i, model):
         run_cfg = cfg.model_copy(update={"seed": run_seed(base_seed, i)})
-        return run_protocol(design, protocol, model, run_cfg, max_time_s=max_time_s, decimation=DECIMATION)[1]
+        return run_plan(design, protocol, model, run_cfg, max_time_s=max_time_s, decimation=DECIMATION)[1]
 
     return map_runs(one, models)
 
@@ -207,7 +207,7 @@ def test_protocol_iii_without_its_contact_exit_never_touches(paper_design, sim_d
     # the plan withdraws and extends again (its retry), three times, then gives up: retracted, in a fault
     proto = without_contact_exit("protocol-iii", initial_gap_m=3e-6)
     cfg = sim_default.model_copy(update={"seed": run_seed(3, index)})
-    res, s = run_protocol(paper_design, proto, grid_models[index], cfg, max_time_s=200, decimation=DECIMATION)
+    res, s = run_plan(paper_design, proto, grid_models[index], cfg, max_time_s=200, decimation=DECIMATION)
     print(f"Protocol III without contact exit, model {index}: {res.state}, margin {s['margin_m'] * 1e9:.2f} nm")
     assert not s["touched"] and s["margin_m"] > 0.5e-9
     # the guard held the tip on every try until the plan gave up (its bounded retry); or it tripped
@@ -218,8 +218,8 @@ def test_protocol_iii_without_its_contact_exit_never_touches(paper_design, sim_d
 @pytest.mark.slow
 def test_protocol_iii_from_300_um_lands_with_five_nanometres(paper_design, sim_default, grid_models):
     cfg = sim_default.model_copy(update={"seed": run_seed(5, 0)})
-    res, s = run_protocol(
-        paper_design, load_protocol("protocol-iii"), grid_models[44], cfg, max_time_s=3000, decimation=DECIMATION
+    res, s = run_plan(
+        paper_design, load_plan("protocol-iii"), grid_models[44], cfg, max_time_s=3000, decimation=DECIMATION
     )
     print(
         f"Protocol III from 300 um: {res.state} at t = {res.records[-1, kn.C_T]:.0f} s, "
@@ -248,7 +248,7 @@ def test_a_reference_ramped_past_the_sample_at_full_speed_never_touches(paper_de
     }
     for i in range(3):
         cfg = sim_default.model_copy(update={"seed": run_seed(11, i)})
-        res, s = run_protocol(paper_design, parse_protocol(raw), None, cfg, max_time_s=5)
+        res, s = run_plan(paper_design, parse_plan(raw), None, cfg, max_time_s=5)
         r = res.records
         limited = (r[:, kn.C_FLAGS].astype(np.int64) & kn.F_LIMITED) != 0
         print(f"ram {i}: {res.state}, margin {s['margin_m'] * 1e9:.2f} nm, limited {limited.mean():.0%}")
@@ -257,13 +257,13 @@ def test_a_reference_ramped_past_the_sample_at_full_speed_never_touches(paper_de
 
 
 def test_a_wrong_threshold_deeper_than_touching_is_no_danger(paper_design, sim_default):
-    raw = json.loads(load_protocol("protocol-ii").model_dump_json(exclude_none=True))
+    raw = json.loads(load_plan("protocol-ii").model_dump_json(exclude_none=True))
     for ph in raw["phases"]:
         for e in ph["exits"]:
             if e["when"]["signal"].startswith("delta_f") and e["when"]["value"] < -0.2:
                 e["when"]["value"] = -3.0  # a typo: -3 Hz, beyond the curve's minimum
-    proto = parse_protocol(raw)
-    _, s = run_protocol(paper_design, proto, None, sim_default.model_copy(update={"seed": 5}), max_time_s=20)
+    proto = parse_plan(raw)
+    _, s = run_plan(paper_design, proto, None, sim_default.model_copy(update={"seed": 5}), max_time_s=20)
     assert not s["touched"] and s["margin_m"] > 0.5e-9
 
 
@@ -306,7 +306,7 @@ def test_a_drifted_delta_f_with_the_tip_retracted_trips_once_and_the_rules_stay_
     a live loop left retracted for 20 minutes of the bundled probe's drift retracted every 60 ms for ever
     (9276 trips in a 25-minute e2e run, the loop never back to retracted nor to fault).
     """
-    from afm.protocols.supervisor import Supervisor, sim_margins
+    from afm.plans.supervisor import Supervisor, sim_margins
     from afm.simulation.config import load_sim_config
     from afm.simulation.probe import default_probe_path
 
@@ -317,7 +317,7 @@ def test_a_drifted_delta_f_with_the_tip_retracted_trips_once_and_the_rules_stay_
     cfg = load_sim_config()
     cfg = cfg.model_copy(update={"probe": cfg.probe.model_copy(update={"file": str(probe)})})
     sim = Simulator(paper_design, config=cfg)
-    sup = Supervisor(sim, load_protocol("protocol-ii"))
+    sup = Supervisor(sim, load_plan("protocol-ii"))
     sup.retract("test")  # the live loop's resting state: retracted, controller 1 at 0, the rules armed
     for _ in range(60):
         sup.step(int(1.0 / sim.dt))  # one minute
@@ -327,7 +327,7 @@ def test_a_drifted_delta_f_with_the_tip_retracted_trips_once_and_the_rules_stay_
     assert sup.current.name == "retracted" and sim.fine_retracted and sim.delta_f_hz < -0.5
     assert not sim_margins(sim)["touched"]
     # a plan starts armed again (it zeroes Delta-f far from the sample first)
-    again = Supervisor(sim, load_protocol("protocol-ii"))
+    again = Supervisor(sim, load_plan("protocol-ii"))
     again.start()
     again.step(100)
     assert not sim.retracting and abs(sim.delta_f_hz) < 0.1 and again.state == "running", (sim.delta_f_hz, again.state)

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from afm.design.document import models_from_doc
-from afm.protocols import load_protocol
-from afm.protocols.plan import parse_protocol
-from afm.protocols.runs import config_for_run, run_protocol, run_seed
+from afm.plans import load_plan
+from afm.plans.plan import parse_plan
+from afm.plans.runs import config_for_run, run_plan, run_seed
 from afm.simulation import kernel as kn
 from afm.simulation.engine import Simulator
 from afm.simulation.hysteresis import (
@@ -33,13 +33,13 @@ GMIN, GMAX = 12.4e-9, 32.4e-9
 
 def _approach_only():
     """Protocol II's approach (controller 1 to 1 um) up to the detection (-0.1 Hz for 5 ms), then its retract."""
-    raw = load_protocol("protocol-ii").model_dump(mode="json")
+    raw = load_plan("protocol-ii").model_dump(mode="json")
     approach, retract = raw["phases"][0], raw["phases"][-1]
     for e in approach["exits"]:
         e["next"] = "retract"
     retract["exits"][0]["when"]["value"] = 0.05
     raw.update(name="protocol-ii-approach", phases=[approach, retract])
-    return parse_protocol(raw, "protocol-ii approach")
+    return parse_plan(raw, "protocol-ii approach")
 
 
 def _slopes(h, u_peak: float, du: float = 0.01) -> np.ndarray:
@@ -59,7 +59,7 @@ def approaches(paper_design, sim_default, grid, shared):
     proto = _approach_only()
 
     def one(i, m):
-        res, s = run_protocol(paper_design, proto, m, config_for_run(sim_default, i), decimation=1000)
+        res, s = run_plan(paper_design, proto, m, config_for_run(sim_default, i), decimation=1000)
         return {
             "gain": m.static_gain_m_per_v,
             "detection_s": s["detection_time_s"],
@@ -142,7 +142,7 @@ def test_per_run_seeds_are_reproducible_and_distinct(paper_design, sim_default, 
     m = grid[45]
 
     def detection(index):
-        return run_protocol(paper_design, proto, m, config_for_run(sim_default, index), decimation=1000)[1][
+        return run_plan(paper_design, proto, m, config_for_run(sim_default, index), decimation=1000)[1][
             "detection_time_s"
         ]
 

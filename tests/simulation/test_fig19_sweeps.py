@@ -1,7 +1,7 @@
 """The sweeps of the paper's Fig. 19: 1 um, 200 nm and 150 nm ranges at 0.5 and 5 rad/s, up to the threshold.
 
 The sizes are peak-to-peak ranges (``range_m`` = 2A; ``amplitude_m`` = A is
-the other way to say it, see :mod:`afm.protocols.sweep`). Every curve reaches
+the other way to say it, see :mod:`afm.plans.sweep`). Every curve reaches
 the contact threshold without touching (``margin_m`` > 0), and the
 approach/retract branches of one detrended sweep separate by several sigmas
 of its own free-space noise at 5 rad/s and stay within the noise at 0.5 rad/s.
@@ -19,15 +19,15 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from afm.protocols import ProtocolError
-from afm.protocols.sweep import (
+from afm.plans import PlanError
+from afm.plans.sweep import (
     FIG19_RANGES_M,
     TOP_MARGIN_M,
     branches,
     hysteresis,
     read_sweep_csv,
     sweep_center,
-    sweep_protocol,
+    sweep_plan,
 )
 from afm_shared.schemas import SweepRequest
 from tests.parallel import map_runs
@@ -62,7 +62,7 @@ def test_the_paper_ranges_are_accepted_as_peak_to_peak(range_m, fine_travel):
     center = sweep_center(req, threshold, fine_travel)
     assert center + req.amplitude_m == pytest.approx(threshold - TOP_MARGIN_M)
     assert center - req.amplitude_m == pytest.approx(threshold - TOP_MARGIN_M - range_m)
-    plan = sweep_protocol(req, center, 0.9e-6)
+    plan = sweep_plan(req, center, 0.9e-6)
     sine = next(p for p in plan.phases if p.name == "sweep").reference
     assert sine.kind == "sine" and sine.amplitude_m == pytest.approx(range_m / 2) and sine.center == center
 
@@ -89,9 +89,9 @@ def test_a_bad_sweep_size_is_refused_naming_the_field(raw, field):
 def test_a_range_that_does_not_fit_below_the_threshold_is_refused_naming_range_m(fine_travel):
     # the default sample puts the -0.4 Hz point at 0.98 um: a 1 um range would go below 0
     req = SweepRequest(omega_rad_s=0.5, range_m=1e-6, cycles=1)
-    with pytest.raises(ProtocolError, match=r"leaves the fine travel.*reduce range_m 1000 nm"):
+    with pytest.raises(PlanError, match=r"leaves the fine travel.*reduce range_m 1000 nm"):
         sweep_center(req, 0.98e-6, fine_travel)
-    with pytest.raises(ProtocolError, match="reduce amplitude_m 500 nm"):
+    with pytest.raises(PlanError, match="reduce amplitude_m 500 nm"):
         sweep_center(SweepRequest(omega_rad_s=0.5, amplitude_m=500e-9, cycles=1), 0.98e-6, fine_travel)
 
 

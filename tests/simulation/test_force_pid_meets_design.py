@@ -25,8 +25,8 @@ import time
 import numpy as np
 import pytest
 
-from afm.protocols.plan import load_protocol, parse_protocol
-from afm.protocols.supervisor import Supervisor
+from afm.plans.plan import load_plan, parse_plan
+from afm.plans.supervisor import Supervisor
 from afm.simulation import kernel as kn
 from afm.simulation.engine import Simulator
 from afm.synthesis.pid import RETUNE_FRACTION, local_slope
@@ -44,13 +44,13 @@ RESPONSE_MIN_S = 0.1
 
 def _protocol():
     """Protocol III from 1 um (one fine extension), force control at SP_LOW until told otherwise."""
-    raw = load_protocol("protocol-iii").model_dump(mode="json")
+    raw = load_plan("protocol-iii").model_dump(mode="json")
     raw["scenario"]["initial_gap_m"] = 1e-6
     for ph in raw["phases"]:
         if ph["name"] == "force":
             ph["setpoint_hz"] = SP_LOW
             ph["exits"] = []
-    return parse_protocol(raw, "protocol-iii from 1 um, force control held")
+    return parse_plan(raw, "protocol-iii from 1 um, force control held")
 
 
 def land_and_step(design, model, config, n_cycles: int, settle_s: float = 2.0) -> dict:

@@ -12,9 +12,9 @@ import sys
 
 import pytest
 
-from afm.protocols import load_protocol
-from afm.protocols.runs import run_protocol
-from afm.protocols.summary import SPREAD_KEYS, margins, spreads, summarize
+from afm.plans import load_plan
+from afm.plans.runs import run_plan
+from afm.plans.summary import SPREAD_KEYS, margins, spreads, summarize
 from afm.studies.robustness import ModelPoint, _analyse_chunk, report_markdown, summarize_set
 
 # its tests share expensive runs (module fixtures, `shared`): one worker runs them in turn, the other
@@ -27,7 +27,7 @@ KEYS = ("min_true_gap_m", "touch_gap_m", "margin_m", "touched")
 @pytest.fixture(scope="module")
 def landing(paper_design, sim_default, shared):
     def compute():
-        res, s = run_protocol(paper_design, load_protocol("protocol-ii"), None, sim_default, decimation=50)
+        res, s = run_plan(paper_design, load_plan("protocol-ii"), None, sim_default, decimation=50)
         return res, s
 
     return shared.get("margins-landing-nominal", compute)

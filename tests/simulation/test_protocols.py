@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from afm.design.document import models_from_doc
-from afm.protocols import load_protocol, parse_protocol
-from afm.protocols.runs import land, run_protocol
-from afm.protocols.summary import phase_segments, step_metrics
+from afm.plans import load_plan, parse_plan
+from afm.plans.runs import land, run_plan
+from afm.plans.summary import phase_segments, step_metrics
 from afm.simulation import kernel as kn
 from afm.simulation.engine import Simulator
 from tests.parallel import map_runs
@@ -46,7 +46,7 @@ def _vibration(r: np.ndarray, a: int, b: int, t0: float, t1: float) -> float:
 
 def _protocol_i_runs(design, protocol, config, compensators: bool) -> list[dict]:
     def one(_, model):
-        res, summary = run_protocol(design, protocol, model, config, compensators=compensators)
+        res, summary = run_plan(design, protocol, model, config, compensators=compensators)
         phases = {p["phase"]: p for p in summary["phases"]}
         row = {
             "label": model.label(),
@@ -70,7 +70,7 @@ def _protocol_i_runs(design, protocol, config, compensators: bool) -> list[dict]
 def protocol_i(paper_design, sim_linear, shared):
     return shared.get(
         "protocol-i",
-        lambda: _protocol_i_runs(paper_design, load_protocol("protocol-i"), sim_linear, compensators=True),
+        lambda: _protocol_i_runs(paper_design, load_plan("protocol-i"), sim_linear, compensators=True),
     )
 
 
@@ -78,7 +78,7 @@ def protocol_i(paper_design, sim_linear, shared):
 def protocol_i_free(paper_design, sim_linear, shared):
     return shared.get(
         "protocol-i-no-compensators",
-        lambda: _protocol_i_runs(paper_design, load_protocol("protocol-i"), sim_linear, compensators=False),
+        lambda: _protocol_i_runs(paper_design, load_plan("protocol-i"), sim_linear, compensators=False),
     )
 
 
@@ -89,7 +89,7 @@ def test_the_settling_specs_are_the_designs(paper_design):
 
 
 def test_the_return_phase_of_protocol_i_is_long_enough_to_measure_settling():
-    (c1_return,) = [p for p in load_protocol("protocol-i").phases if p.name == "c1_return"]
+    (c1_return,) = [p for p in load_plan("protocol-i").phases if p.name == "c1_return"]
     (stop,) = [e.when.value for e in c1_return.exits if e.when.signal == "time_in_phase_s"]
     assert stop >= 3 * C1_SETTLING_S  # summary.step_metrics looks at 3 x the settling spec
 
@@ -129,14 +129,14 @@ def protocol_i_step_switch(paper_design, sim_linear, shared):
     """Protocol I with controller 2's reference a plain step to 0.7 um (no sine): the switch transient alone."""
 
     def compute():
-        raw = load_protocol("protocol-i").model_dump(mode="json")
+        raw = load_plan("protocol-i").model_dump(mode="json")
         (c2,) = [p for p in raw["phases"] if p["name"] == "c2_sine"]
         c2["reference"] = {"kind": "hold", "value": 0.7e-6}
         c2["exits"] = [{"when": {"signal": "time_in_phase_s", "op": ">=", "value": 0.05}, "next": "c1_return"}]
-        protocol = parse_protocol(raw, "protocol-i, step only")
+        protocol = parse_plan(raw, "protocol-i, step only")
         out = []
         for model in models_from_doc(paper_design):
-            res, summary = run_protocol(paper_design, protocol, model, sim_linear)
+            res, summary = run_plan(paper_design, protocol, model, sim_linear)
             a, b = _segment(res, "c2_sine")
             r = res.records
             # relative to the travel the stage really makes: from where it is at the switch to 0.7 um
@@ -196,10 +196,10 @@ def protocol_iii(paper_design, sim_default, shared):
     """Protocol III from 30 um (instead of 300 um: the same woodpecker, 37 steps instead of 375)."""
 
     def compute():
-        raw = load_protocol("protocol-iii").model_dump(mode="json")
+        raw = load_plan("protocol-iii").model_dump(mode="json")
         raw["scenario"]["initial_gap_m"] = 30e-6
-        protocol = parse_protocol(raw, "protocol-iii from 30 um")
-        res, summary = run_protocol(paper_design, protocol, None, sim_default)
+        protocol = parse_plan(raw, "protocol-iii from 30 um")
+        res, summary = run_plan(paper_design, protocol, None, sim_default)
         r = res.records
         seg = _segment(res, "force")
         keep = r[seg[0] - 50_000 : seg[1]] if seg else r[-1:]  # the last second before force control, and after

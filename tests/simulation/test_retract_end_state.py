@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from afm.design.document import models_from_doc
-from afm.protocols import load_protocol
-from afm.protocols.runs import run_protocol
+from afm.plans import load_plan
+from afm.plans.runs import run_plan
 from afm.simulation import kernel as kn
 from afm.simulation.hysteresis import hysteresis_for_gain, hysteresis_output, remanence_m
 
@@ -53,7 +53,7 @@ def protocol_i_ends(paper_design, sim_default):
     ms = list(models_from_doc(paper_design))
     out = []
     for m in (ms[0], ms[47], ms[89]):  # box minimum gain, mid-box, box maximum gain
-        _res, s = run_protocol(paper_design, load_protocol("protocol-i"), m, sim_default, decimation=200)
+        _res, s = run_plan(paper_design, load_plan("protocol-i"), m, sim_default, decimation=200)
         out.append((m, s))
     return out
 
@@ -73,7 +73,7 @@ def test_protocol_i_ends_retracted_where_the_stage_really_is(protocol_i_ends):
 
 def test_without_hysteresis_the_retract_reaches_0(paper_design, sim_default):
     cfg = sim_default.model_copy(update={"hysteresis": sim_default.hysteresis.model_copy(update={"enabled": False})})
-    _res, s = run_protocol(paper_design, load_protocol("protocol-i"), None, cfg, decimation=200)
+    _res, s = run_plan(paper_design, load_plan("protocol-i"), None, cfg, decimation=200)
     e = s["end_state"]
     assert e["remanence_m"] == 0.0 and abs(e["z_true_m"]) < 3e-9 and s["retracted"]
 

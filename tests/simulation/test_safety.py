@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from afm.errors import AFMError
-from afm.protocols import load_protocol, parse_protocol
-from afm.protocols.supervisor import Supervisor
+from afm.plans import load_plan, parse_plan
+from afm.plans.supervisor import Supervisor
 from afm.simulation import kernel as kn
 from afm.simulation.config import CoarseCfg
 from afm.simulation.engine import Simulator
@@ -93,8 +93,8 @@ RECKLESS = {
 
 def test_a_protocol_that_pushes_into_the_sample_is_held_back_by_the_crash_guard(paper_design, sim_default, probe):
     """A hold at the sample itself: the guard slows the tip once the probe feels the sample and freezes it."""
-    sim = Simulator(paper_design, config=parse_protocol(RECKLESS).scenario.apply(sim_default))
-    sup = Supervisor(sim, parse_protocol(RECKLESS))
+    sim = Simulator(paper_design, config=parse_plan(RECKLESS).scenario.apply(sim_default))
+    sup = Supervisor(sim, parse_plan(RECKLESS))
     sup.start()
     limited = False
     while sim.time_s < 2.0:
@@ -108,8 +108,8 @@ def test_a_protocol_that_pushes_into_the_sample_is_held_back_by_the_crash_guard(
 def test_a_crash_in_a_protocol_ends_retracted_with_controller_1_at_0(paper_design, sim_default):
     """The supervisor's side of a trip: a protocol that pushes on (a hold 30 nm past the contact point)."""
     raw = RECKLESS
-    sim = Simulator(paper_design, config=parse_protocol(raw).scenario.apply(sim_default), crash_guard=False)
-    res = Supervisor(sim, parse_protocol(raw)).run(max_time_s=2.0)
+    sim = Simulator(paper_design, config=parse_plan(raw).scenario.apply(sim_default), crash_guard=False)
+    res = Supervisor(sim, parse_plan(raw)).run(max_time_s=2.0)
     # without the crash guard controller 2 rushes through the well faster than the PLL (17.5 ms) can show
     # it: the |Delta-f| guard catches the repulsion instead (probe.py explains the physics)
     assert res.state == "fault" and "global abort" in res.message
@@ -168,7 +168,7 @@ def test_a_protocol_that_steps_coarse_with_the_fine_stage_out_faults_and_retract
             },
         ],
     }
-    p = parse_protocol(raw)
+    p = parse_plan(raw)
     sim = Simulator(paper_design, config=p.scenario.apply(sim_default))
     res = Supervisor(sim, p).run(max_time_s=3.0)
     assert res.state == "fault" and "coarse step refused" in res.message
@@ -176,11 +176,11 @@ def test_a_protocol_that_steps_coarse_with_the_fine_stage_out_faults_and_retract
 
 
 def _protocol_iii(**changes):
-    raw = load_protocol("protocol-iii").model_dump(mode="json")
+    raw = load_plan("protocol-iii").model_dump(mode="json")
     for phase, field, value in changes.get("phase", []):
         next(p for p in raw["phases"] if p["name"] == phase)[field] = value
     raw.update(changes.get("top", {}))
-    return parse_protocol(raw)
+    return parse_plan(raw)
 
 
 def test_the_approach_watchdog_stops_an_endless_woodpecker(paper_design, sim_default):
@@ -206,7 +206,7 @@ def test_the_protocol_watchdog_stops_a_protocol_that_runs_too_long(paper_design,
 
 
 def test_the_operators_retract_is_always_accepted_and_ends_retracted(paper_design, sim_default):
-    p = load_protocol("protocol-ii")
+    p = load_plan("protocol-ii")
     sim = Simulator(paper_design, config=p.scenario.apply(sim_default))
     sup = Supervisor(sim, p)
     sup.start()
@@ -243,7 +243,7 @@ def test_a_protocol_started_after_an_unsupervised_trip_has_its_safety_rules_arme
             {"name": "push", "mode": "landing", "controller": "c2", "reference": {"kind": "hold", "value": 300e-9}}
         ],
     }
-    res = Supervisor(sim, parse_protocol(raw)).run(max_time_s=2.0)
+    res = Supervisor(sim, parse_plan(raw)).run(max_time_s=2.0)
     assert res.state == "fault" and "tip retracted" in res.message  # tripped again, and retracted
     assert [e["kind"] for e in res.events].count("limit_hit") == 1
     assert res.records[:, kn.C_GAP].min() > -5e-9

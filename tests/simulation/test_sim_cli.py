@@ -12,9 +12,9 @@ import pytest
 
 from afm.cli import main
 from afm.design import default_design_path
-from afm.protocols import load_protocol
-from afm.protocols.runs import RUN_COLUMNS
-from afm.protocols.sweep import read_sweep_csv
+from afm.plans import load_plan
+from afm.plans.runs import RUN_COLUMNS
+from afm.plans.sweep import read_sweep_csv
 from afm_shared.schemas import SweepRequest
 
 
@@ -45,7 +45,7 @@ def test_simulate_protocol_i_on_the_grid_writes_90_runs_a_summary_and_the_figure
     assert "90 run(s) of protocol-i" in r.stdout and "[100.0 %]" in r.stderr  # progress while it runs
     csvs = sorted(out.glob("run-*.csv"))
     assert [p.name for p in csvs] == [f"run-{i:03d}.csv" for i in range(90)]
-    phases = {p.name for p in load_protocol("protocol-i").phases}
+    phases = {p.name for p in load_plan("protocol-i").phases}
     labels = set()
     for p in csvs:
         comments, header, rows = _read_run_csv(p)
@@ -129,7 +129,7 @@ def test_sweep_writes_an_approach_retract_csv_with_metadata(tmp_path):
 @pytest.fixture(scope="module")
 def bad_files(tmp_path_factory, paper_design):
     d = tmp_path_factory.mktemp("bad")
-    raw = load_protocol("protocol-i").model_dump(mode="json")
+    raw = load_plan("protocol-i").model_dump(mode="json")
     raw["phases"][0]["reference"]["value"] = 2e-6
     (d / "far.json").write_text(json.dumps(raw))
     doc = paper_design.model_dump(mode="json")

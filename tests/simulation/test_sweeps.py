@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from afm.protocols import ProtocolError
-from afm.protocols.runs import RunIncomplete, land_and_sweep
-from afm.protocols.sweep import (
+from afm.plans import PlanError
+from afm.plans.runs import RunIncomplete, land_and_sweep
+from afm.plans.sweep import (
     APPROACH,
     RETRACT,
     branches,
@@ -151,7 +151,7 @@ def test_the_sweep_csv_round_trips(sweeps):
     ],
 )
 def test_a_malformed_sweep_csv_is_refused(text, message):
-    with pytest.raises(ProtocolError, match=message):
+    with pytest.raises(PlanError, match=message):
         read_sweep_csv(text)
 
 
@@ -191,12 +191,12 @@ def test_a_bad_sweep_request_is_refused(field, value):
 
 def test_a_sweep_outside_the_fine_travel_is_refused(fine_travel):
     req = SweepRequest(omega_rad_s=0.5, amplitude_m=AMPLITUDE_M, cycles=1, center_m=1.4e-6)
-    with pytest.raises(ProtocolError, match="leaves the fine travel"):
+    with pytest.raises(PlanError, match="leaves the fine travel"):
         sweep_center(req, None, fine_travel)
-    with pytest.raises(ProtocolError, match="land the tip first"):
+    with pytest.raises(PlanError, match="land the tip first"):
         sweep_center(SweepRequest(omega_rad_s=0.5, amplitude_m=AMPLITUDE_M, cycles=1), None, fine_travel)
     # anchored on a landing whose threshold is too close to 0: the bottom of the sine would be below 0
-    with pytest.raises(ProtocolError, match="leaves the fine travel"):
+    with pytest.raises(PlanError, match="leaves the fine travel"):
         sweep_center(SweepRequest(omega_rad_s=0.5, amplitude_m=AMPLITUDE_M, cycles=1), 300e-9, fine_travel)
 
 
@@ -209,7 +209,7 @@ def test_land_and_sweep_refuses_a_bad_centre_before_it_lands(paper_design, sim_d
         }
     )
     req = SweepRequest(omega_rad_s=0.5, amplitude_m=AMPLITUDE_M, cycles=1, center_m=1.4e-6)
-    with pytest.raises(ProtocolError, match="leaves the fine travel"):
+    with pytest.raises(PlanError, match="leaves the fine travel"):
         land_and_sweep(paper_design, req, far)
     # and the same landing with a good request reports that it could not land (no exception from the loop)
     with pytest.raises(RunIncomplete, match=r"landing did not complete.*coarse stage is disabled"):

@@ -12,7 +12,7 @@ import pytest
 
 from afm.design.document import load_design
 from afm.identification.experiments import PLAN
-from afm.protocols.plan import load_protocol
+from afm.plans.plan import load_plan
 from afm.simulation.config import load_sim_config
 from afm.studies.clearance import clearance_exit, run_once, with_hold
 
@@ -30,14 +30,14 @@ def too_close_hold_s(plan) -> float:
 
 @pytest.mark.parametrize("seed", NOISIEST_SEEDS)
 def test_noise_alone_stays_below_the_detection_level_for_far_less_than_the_plans_hold(seed):
-    plan = load_protocol(PLAN)
+    plan = load_plan(PLAN)
     run = run_once(load_design(), load_sim_config(), with_hold(plan, math.inf), seed)
     assert run["after_clearance"] == "to-offset", run
     assert run["longest_below_level_s"] < 0.5 * too_close_hold_s(plan), run
 
 
 def test_the_slowest_clearance_completes_well_within_its_time_limit():
-    plan = load_protocol(PLAN)
+    plan = load_plan(PLAN)
     run = run_once(load_design(), load_sim_config(), plan, SLOWEST_SEED)
     limit = clearance_exit(plan, "time_in_phase_s").when.value
     assert run["after_clearance"] == "to-offset" and run["clearance_s"] < 0.7 * limit, run
@@ -45,7 +45,7 @@ def test_the_slowest_clearance_completes_well_within_its_time_limit():
 
 
 def test_with_hold_changes_only_the_clearances_delta_f_exit():
-    plan = load_protocol(PLAN)
+    plan = load_plan(PLAN)
     changed = with_hold(plan, 0.123)
     assert too_close_hold_s(changed) == 0.123 and too_close_hold_s(plan) != 0.123
     assert [p.model_dump() for p in changed.phases[1:]] == [p.model_dump() for p in plan.phases[1:]]

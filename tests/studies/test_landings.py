@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from afm.protocols.plan import load_protocol, with_exit_hold
+from afm.plans.plan import load_plan, with_exit_hold
 from afm.studies.landings import main
 
 pytestmark = pytest.mark.slow
@@ -22,7 +22,7 @@ def test_the_study_says_where_each_landing_detected_and_how_close_it_came(capsys
 
 
 def test_a_detection_hold_changes_the_detection_exits_only():
-    plan = load_protocol("protocol-iii")
+    plan = load_plan("protocol-iii")
     changed = with_exit_hold(plan, 0.123, lambda ph, e: e.event == "contact_detected")
     pairs = [
         (a, b) for p, q in zip(plan.phases, changed.phases, strict=True) for a, b in zip(p.exits, q.exits, strict=True)
@@ -30,7 +30,7 @@ def test_a_detection_hold_changes_the_detection_exits_only():
     detection = [(a, b) for a, b in pairs if a.event == "contact_detected"]
     assert detection and all(b.when.hold_s == 0.123 != a.when.hold_s for a, b in detection)
     assert all(a == b for a, b in pairs if a.event != "contact_detected")
-    assert plan == load_protocol("protocol-iii")  # the plan itself is left as it was
+    assert plan == load_plan("protocol-iii")  # the plan itself is left as it was
 
 
 @pytest.mark.parametrize("bad", ["-1", "nan", "inf"])

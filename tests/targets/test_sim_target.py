@@ -9,7 +9,7 @@ import time
 import pytest
 
 from afm.design import load_design
-from afm.protocols import tuning
+from afm.plans import tuning
 from afm.targets.sim import SimTarget
 from tests.service.conftest import SIM_SPEED
 
@@ -71,7 +71,7 @@ def test_the_pace_is_the_speed_asked_and_never_faster():
 
 
 def test_the_loop_runner_adapts_every_simulator_it_builds_and_lands_only_the_plans_it_was_given():
-    from afm.protocols.plan import load_protocol
+    from afm.plans.plan import load_plan
     from afm.targets.target import CommandRefused
 
     built = []
@@ -82,14 +82,14 @@ def test_the_loop_runner_adapts_every_simulator_it_builds_and_lands_only_the_pla
         return {"c1": 0.0, "c2": 1e-12}
 
     design = load_design()
-    target = SimTarget(design, "paper-default", adapt=adapt, protocols={"mine": load_protocol("protocol-ii")})
+    target = SimTarget(design, "paper-default", adapt=adapt, protocols={"mine": load_plan("protocol-ii")})
     assert built == [target.sim] and target.adaptation == {"c1": 0.0, "c2": 1e-12}
     assert target.state().limits.crash_delta_f_hz == -0.9  # the snapshot shows the adapted simulator
     with pytest.raises(CommandRefused, match=r"protocol 'protocol-iii' was not uploaded \(uploaded: mine\)"):
         target.land("protocol-iii")
     # another design: built again, adapted by the new hook, and the new plans replace the old
     target.load_design(
-        design, "again", adapt=lambda sim: {"c1": 2.0, "c2": 2.0}, protocols={"other": load_protocol("protocol-ii")}
+        design, "again", adapt=lambda sim: {"c1": 2.0, "c2": 2.0}, protocols={"other": load_plan("protocol-ii")}
     )
     assert len(built) == 1 and target.adaptation == {"c1": 2.0, "c2": 2.0} and target.state().design_id == "again"
     with pytest.raises(CommandRefused, match=r"uploaded: other\)"):

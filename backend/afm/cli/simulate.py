@@ -13,10 +13,10 @@ margin, the margin to the sample ``min_true_gap_m``, ``touch_gap_m``,
 detection time, min true gap, margin and switch jump) and, with
 ``--report``, ``positions.png`` (paper Fig. 13). With ``--models grid`` or
 ``montecarlo:N`` run i has its own noise seed,
-:func:`afm.protocols.runs.run_seed` of the settings' seed and i (a
+:func:`afm.plans.runs.run_seed` of the settings' seed and i (a
 single nominal run uses the settings' seed).
 ``afm sweep`` writes the approach/retract CSV of
-:func:`afm.protocols.sweep.write_sweep_csv`.
+:func:`afm.plans.sweep.write_sweep_csv`.
 
 Exit status: 0 every run completed; 1 a run ran but failed (diverged, or ended
 in a safety fault such as the crash limit; a landing or sweep that did not
@@ -102,9 +102,9 @@ def run_simulate_cmd(args) -> int:
     import numpy as np
 
     from afm.design import load_design
-    from afm.protocols import load_protocol
-    from afm.protocols.runs import config_for_run, run_protocol, write_run_csv
-    from afm.protocols.summary import spreads
+    from afm.plans import load_plan
+    from afm.plans.runs import config_for_run, run_plan, write_run_csv
+    from afm.plans.summary import spreads
     from afm.simulation.config import load_sim_config
 
     if args.decimation < 1 or args.decimation > 10000:
@@ -115,7 +115,7 @@ def run_simulate_cmd(args) -> int:
         raise AFMError(f"--seed must be >= 0, got {args.seed}")
     if args.out.exists() and not args.out.is_dir():
         raise AFMError(f"--out {args.out} exists and is not a folder")
-    protocol = load_protocol(args.protocol)
+    protocol = load_plan(args.protocol)
     design = load_design(args.design)
     protocol.check_travel(design.actuator.limits.fine_travel_m)
     config = load_sim_config(args.sim)
@@ -132,7 +132,7 @@ def run_simulate_cmd(args) -> int:
     status = 0
     for i, model in enumerate(models):
         run_config = config if args.models == "nominal" else config_for_run(config, i)
-        res, summary = run_protocol(
+        res, summary = run_plan(
             design,
             protocol,
             model,
@@ -178,7 +178,7 @@ def run_simulate_cmd(args) -> int:
     }
     (args.out / "summary.json").write_text(json.dumps(agg, indent=1, allow_nan=False))
     if args.report:
-        from afm.protocols.runs import positions_figure
+        from afm.plans.runs import positions_figure
 
         positions_figure(results, args.out / "positions.png", protocol.name)
     print(
@@ -227,7 +227,7 @@ def _sweep_request(omega, amplitude, range_m, cycles, center):
 
 def run_sweep_cmd(args) -> int:
     from afm.design import load_design
-    from afm.protocols.sweep import (
+    from afm.plans.sweep import (
         FIG19_OMEGAS_RAD_S,
         FIG19_RANGES_M,
         SweepIncomplete,

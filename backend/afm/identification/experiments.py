@@ -113,13 +113,13 @@ def run_on_simulator(config, design, folder: Path, stage: str = "stage 1") -> tu
     ``config`` is the simulated instrument (its hidden actuator is the truth), ``design`` the controllers,
     ``stage`` the name the records give the stage (runs on several stages of one reference are combined by it).
     """
-    from afm.protocols.plan import load_protocol
-    from afm.protocols.supervisor import Supervisor
+    from afm.plans.plan import load_plan
+    from afm.plans.supervisor import Supervisor
     from afm.simulation import kernel as kn
     from afm.simulation.engine import Simulator
 
     sim = Simulator(design, config=config)
-    run = Supervisor(sim, load_protocol(PLAN)).run()
+    run = Supervisor(sim, load_plan(PLAN)).run()
     if run.state != "done":
         raise IdentificationError(f"the identification plan did not complete: {run.message}")
     r = run.records

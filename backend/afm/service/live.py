@@ -31,7 +31,7 @@ from concurrent.futures import TimeoutError as FutureTimeout
 import numpy as np
 
 from afm.errors import AFMError
-from afm.protocols.sweep import loop_area, piecewise_slopes
+from afm.plans.sweep import loop_area, piecewise_slopes
 from afm.store import Store
 from afm.store.db import StoreError, to_json
 from afm_shared.schemas import SWEEP_RECORDED_COLUMNS

@@ -32,8 +32,8 @@ import numpy as np
 
 from afm.design.document import load_design
 from afm.identification.experiments import PLAN, TOO_CLOSE_PHASE
-from afm.protocols.plan import ExitRule, Protocol, load_protocol, with_exit_hold
-from afm.protocols.supervisor import Supervisor
+from afm.plans.plan import ExitRule, Plan, load_plan, with_exit_hold
+from afm.plans.supervisor import Supervisor
 from afm.simulation import kernel as kn
 from afm.simulation.config import SimConfig, load_sim_config
 from afm.simulation.engine import Simulator
@@ -44,13 +44,13 @@ IDLE_STEP_S = 3.1
 CLEARANCE_PHASE = "clearance"
 
 
-def clearance_exit(plan: Protocol, signal: str = "delta_f_hz") -> ExitRule:
+def clearance_exit(plan: Plan, signal: str = "delta_f_hz") -> ExitRule:
     """The clearance's exit on ``signal``: on ``delta_f_hz`` the too-close rule, on ``time_in_phase_s`` its limit."""
     (rule,) = [e for ph in plan.phases if ph.name == CLEARANCE_PHASE for e in ph.exits if e.when.signal == signal]
     return rule
 
 
-def with_hold(plan: Protocol, hold_s: float) -> Protocol:
+def with_hold(plan: Plan, hold_s: float) -> Plan:
     """The plan with the clearance's Delta-f exit held ``hold_s`` (``inf``: the exit never fires)."""
     return with_exit_hold(plan, hold_s, lambda ph, e: ph.name == CLEARANCE_PHASE and e.when.signal == "delta_f_hz")
 
@@ -68,7 +68,7 @@ def longest_below_s(values: np.ndarray, level: float, dt_s: float) -> float:
     return float((edges[1::2] - edges[::2]).max(initial=0) * dt_s)
 
 
-def run_once(design: DesignDocument, config: SimConfig, plan: Protocol, seed: int) -> dict:
+def run_once(design: DesignDocument, config: SimConfig, plan: Plan, seed: int) -> dict:
     """One live-like run of the plan (idle, then the plan from retracted); its outcome and its clearance."""
     sim = Simulator(design, None, config.model_copy(update={"seed": seed}))
     sim.advance(round((seed % 7) * IDLE_STEP_S / sim.dt) + 10)
@@ -130,7 +130,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     design, config = load_design(), load_sim_config()
     if a.gap_m is not None:
         config = config.model_copy(update={"sample": config.sample.model_copy(update={"initial_gap_m": a.gap_m})})
-    plan = load_protocol(PLAN)
+    plan = load_plan(PLAN)
     if a.hold_s is not None:
         plan = with_hold(plan, a.hold_s)
     with ThreadPoolExecutor(a.threads) as ex:

@@ -36,8 +36,8 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from afm.design.document import load_design
-from afm.protocols.plan import Protocol, load_protocol, with_exit_hold
-from afm.protocols.supervisor import Supervisor
+from afm.plans.plan import Plan, load_plan, with_exit_hold
+from afm.plans.supervisor import Supervisor
 from afm.simulation.config import SimConfig, load_sim_config
 from afm.simulation.engine import Simulator
 from afm_shared.schemas import DesignDocument
@@ -46,12 +46,12 @@ from afm_shared.schemas import DesignDocument
 IDLE_STEP_S = 3.1
 
 
-def land_once(design: DesignDocument, config: SimConfig, seed: int, protocol: str | Protocol = "protocol-iii") -> dict:
+def land_once(design: DesignDocument, config: SimConfig, seed: int, protocol: str | Plan = "protocol-iii") -> dict:
     """One live-like landing (idle, then land from retracted); its end, deepest estimate and detection gap."""
     sim = Simulator(design, None, config.model_copy(update={"seed": seed}))
     sim.advance(round((seed % 7) * IDLE_STEP_S / sim.dt) + 10)
     sim.reset_min_gap()
-    plan = load_protocol(protocol) if isinstance(protocol, str) else protocol
+    plan = load_plan(protocol) if isinstance(protocol, str) else protocol
     sup = Supervisor(sim, plan, stop_before_force=True, keep_records=False)
     run = sup.run(400.0)
     detected = [e["detail"]["sim_gap_m"] for e in run.events if e["kind"] == "contact_detected"]
@@ -151,7 +151,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         ap.error("--n and --threads must be at least 1")
     if a.detection_hold_s is not None and not (a.detection_hold_s >= 0 and math.isfinite(a.detection_hold_s)):
         ap.error(f"--detection-hold-s must be a finite number of seconds >= 0, got {a.detection_hold_s}")
-    plan = load_protocol(a.protocol)
+    plan = load_plan(a.protocol)
     if a.detection_hold_s is not None:
         plan = with_exit_hold(plan, a.detection_hold_s, lambda ph, e: e.event == "contact_detected")
     design, config = load_design(), load_sim_config()

@@ -15,7 +15,7 @@ For each model of a set it records:
   the Protocol II landing, with every nonlinear effect of the simulator
   on and the model's dynamics, gain (its own hysteresis around it) and
   delay, and its own noise: model ``j`` of a set gets the seed
-  :func:`afm.protocols.runs.run_seed` (study seed, set offset + ``j``),
+  :func:`afm.plans.runs.run_seed` (study seed, set offset + ``j``),
   whatever the chunking. Each run reports the margin to the sample
   (``min_true_gap_m``, ``touch_gap_m``, ``margin_m``, ``touched``), the
   detection time and where the stage ended; each set the spread
@@ -35,7 +35,7 @@ from afm.design.build import analyse
 from afm.design.document import controller_from_doc, parse_design
 from afm.model.grid import box_corners, sample_box
 from afm.model.plant import ModelSet, actuator_model
-from afm.protocols.summary import spread
+from afm.plans.summary import spread
 from afm_shared.schemas import DesignDocument
 
 STUDY_FORMAT = "afm-robustness/1"
@@ -101,16 +101,16 @@ def _analyse_chunk(doc_json: str, points: Sequence[ModelPoint], hybrid: bool, se
                 "phase_margin_deg": _num(pm[i]) if st else None,
             }
     if hybrid:
-        from afm.protocols import load_protocol
-        from afm.protocols.runs import run_protocol, run_seed
+        from afm.plans import load_plan
+        from afm.plans.runs import run_plan, run_seed
         from afm.simulation.config import load_sim_config
 
         base = load_sim_config()
-        protocols = {"protocol_i": load_protocol("protocol-i"), "landing": load_protocol("protocol-ii")}
+        protocols = {"protocol_i": load_plan("protocol-i"), "landing": load_plan("protocol-ii")}
         for i, m in enumerate(ms):
             cfg = base.model_copy(update={"seed": run_seed(seed, first + i)})
             for key, proto in protocols.items():
-                _res, s = run_protocol(doc, proto, m, cfg, decimation=50)
+                _res, s = run_plan(doc, proto, m, cfg, decimation=50)
                 phases = {p["phase"]: p for p in s["phases"]}
                 out[i][key] = {
                     "final_state": s["final_state"],

@@ -52,8 +52,7 @@ import afm
 from afm.design import load_design, parse_design
 from afm.documents import plain_data
 from afm.errors import AFMError
-from afm.protocols.plan import Protocol, parse_protocol
-from afm.protocols.plan import ProtocolError as PlanError
+from afm.plans.plan import Plan, PlanError, parse_plan
 from afm.realtime import request_real_time
 from afm.simulation.config import SimConfig
 from afm.simulation.discrete import DiscreteController
@@ -99,7 +98,7 @@ class Installed:
     controllers: tuple[DiscreteController, DiscreteController]
     force_pid: wire.ForcePidUpload
     safety: wire.SafetyUpload
-    protocols: dict[str, Protocol]
+    protocols: dict[str, Plan]
     digest: str
 
 
@@ -126,7 +125,7 @@ def prepare_upload(upload: wire.Upload, sample_rate_hz: float) -> Installed:
     protocols = {}
     for name, raw in upload.supervisor.protocols.items():
         try:
-            p = parse_protocol(raw, f"uploaded protocol {name!r}")
+            p = parse_plan(raw, f"uploaded protocol {name!r}")
             p.check_travel(upload.safety.fine_travel_m)
         except PlanError as exc:
             raise CommandRefused(str(exc)) from None

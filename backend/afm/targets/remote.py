@@ -36,8 +36,8 @@ from pydantic import BaseModel, ValidationError
 
 import afm
 from afm.design import compensators_from_doc, controller_from_doc, dumps_design
-from afm.protocols.plan import preset_protocol_documents
-from afm.protocols.supervisor import RETRACT_PHASES
+from afm.plans.plan import preset_plan_documents
+from afm.plans.supervisor import RETRACT_PHASES
 from afm.simulation.discrete import discretise_controller
 from afm.simulation.probe import ProbeParams, load_probe
 from afm.targets import wire
@@ -101,7 +101,7 @@ def build_upload(
                                  kd_m_s_per_hz=pid.kd_m_s_per_hz, slope_hz_per_m=pid.slope_hz_per_m),
         safety=wire.SafetyUpload(crash_delta_f_hz=probe.crash_limit_hz, abort_abs_delta_f_hz=probe.abort_abs_hz,
                             fine_travel_m=limits.fine_travel_m, u_min_v=limits.u_min_v, u_max_v=limits.u_max_v),
-        supervisor=wire.SupervisorUpload(protocols=protocols if protocols is not None else preset_protocol_documents()),
+        supervisor=wire.SupervisorUpload(protocols=protocols if protocols is not None else preset_plan_documents()),
     )  # fmt: skip
 
 
@@ -268,7 +268,7 @@ class RemoteTarget(EventSource):
         self.heartbeat_s, self.link_timeout_s = heartbeat_s, link_timeout_s
         self.telemetry = TelemetryRing(ring_capacity)
         self._probe = probe or load_probe()
-        self._protocols = preset_protocol_documents()
+        self._protocols = preset_plan_documents()
         super().__init__()
         self._lock = threading.Lock()
         self._online = False

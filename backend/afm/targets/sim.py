@@ -32,9 +32,9 @@ from concurrent.futures import Future, ThreadPoolExecutor
 import numpy as np
 
 from afm.errors import AFMError
-from afm.protocols.plan import Protocol, load_protocol
-from afm.protocols.supervisor import RETRACT_PHASES, Supervisor, sim_margins
-from afm.protocols.sweep import SweepSink, SweepStream, sweep_center, sweep_protocol
+from afm.plans.plan import Plan, load_plan
+from afm.plans.supervisor import RETRACT_PHASES, Supervisor, sim_margins
+from afm.plans.sweep import SweepSink, SweepStream, sweep_center, sweep_plan
 from afm.realtime import normal_scheduling, request_real_time
 from afm.simulation import kernel as kn
 from afm.simulation.config import SimConfig, load_sim_config
@@ -75,7 +75,7 @@ class SimTarget(EventSource):
         backend uploaded with it. Its report is :attr:`adaptation`.
     protocols : mapping, optional
         The plans :meth:`land` may run, by name; by default the bundled ones
-        and plan files (:func:`afm.protocols.plan.load_protocol`).
+        and plan files (:func:`afm.plans.plan.load_plan`).
     speed : float, optional
         Simulated seconds per wall-clock second (1: real time, the default).
         Deadlines (``tick_s``, ``max_lag_s``) stay in wall-clock time.
@@ -95,7 +95,7 @@ class SimTarget(EventSource):
         config: SimConfig | None = None,
         *,
         adapt: Adapt | None = None,
-        protocols: Mapping[str, Protocol] | None = None,
+        protocols: Mapping[str, Plan] | None = None,
         tick_s: float = 1e-3,
         max_lag_s: float = 5e-3,
         ring_capacity: int = 1 << 19,
@@ -217,13 +217,13 @@ class SimTarget(EventSource):
             message = f"internal error of the loop ({type(exc).__name__}: {exc}); tip retracted"
             self._start_retract("failed", message, supervisor=self._safety_supervisor())
 
-    def _supervisor(self, protocol: Protocol, **live) -> Supervisor:
+    def _supervisor(self, protocol: Plan, **live) -> Supervisor:
         """A supervisor of ``protocol`` on this loop: its events to the subscribers, its rows to the telemetry."""
         return Supervisor(self.sim, protocol, on_event=self._emit, keep_records=False, on_rows=self._push, **live)
 
     def _safety_supervisor(self) -> Supervisor:
         """A supervisor for the built-in retract sequence only (no protocol of its own runs)."""
-        return self._supervisor(load_protocol("protocol-ii"))
+        return self._supervisor(load_plan("protocol-ii"))
 
     def _push(self, rows: np.ndarray) -> None:
         if not rows.size:
@@ -272,7 +272,7 @@ class SimTarget(EventSource):
             except Exception as exc:  # a refused command goes back to its caller; the loop goes on
                 fut.set_exception(exc)
 
-    def _supervise(self, protocol: Protocol) -> None:
+    def _supervise(self, protocol: Plan) -> None:
         # the PID tuning (tens of ms of python-control) in the background, off the loop thread
         sup = self._supervisor(protocol, stop_before_force=True, background=self._background)
         sup.start()
@@ -281,7 +281,7 @@ class SimTarget(EventSource):
     def land(self, protocol: str = "protocol-iii") -> None:
         """Run a plan from the retracted state: one of ``protocols`` if given, else a bundled one or a plan file."""
         if self._protocols is None:
-            self._land(load_protocol(protocol))
+            self._land(load_plan(protocol))
             return
         plan = self._protocols.get(protocol)
         if plan is None:
@@ -402,7 +402,7 @@ class SimTarget(EventSource):
         design_id: str,
         *,
         adapt: Adapt | None = None,
-        protocols: Mapping[str, Protocol] | None = None,
+        protocols: Mapping[str, Plan] | None = None,
         where: str = "the live loop",
     ) -> None:
         """Run another design (tip retracted only); ``adapt`` and ``protocols`` replace the ones given at start."""
@@ -439,7 +439,7 @@ class SimTarget(EventSource):
             except AFMError as exc:
                 raise CommandRefused(str(exc)) from None
             self._sweep = SweepStream(sweep_id, sink, req, self.config.sample_rate_hz)
-            self._supervise(sweep_protocol(req, center, self.sim.z_ref_m))
+            self._supervise(sweep_plan(req, center, self.sim.z_ref_m))
             self.mode = "sweeping"
             self._event("sweep_started", f"sweep {sweep_id} started", sweep_id=sweep_id, center_m=center)
             return center

@@ -19,7 +19,7 @@ from typing import Protocol
 import numpy as np
 
 from afm.errors import AFMError
-from afm.protocols.sweep import SweepSink
+from afm.plans.sweep import SweepSink
 from afm_shared.schemas import DesignDocument, LoopState, SweepRequest, SwitchInfo
 from afm_shared.schemas.loop import TELEMETRY_COLUMNS
 

@@ -12,7 +12,7 @@ from fastapi import HTTPException, Path, Request, Response
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import StreamingResponse
 
-from afm.protocols.sweep import drift_line, remove_drift, sweep_csv_head, sweep_csv_rows
+from afm.plans.sweep import drift_line, remove_drift, sweep_csv_head, sweep_csv_rows
 from afm.service.deps import OperatorDep, SettingsDep, StoreDep, TargetDep
 from afm.service.live import SweepRecorder
 from afm.service.methods import link_to

@@ -13,8 +13,8 @@ import numpy as np
 
 from afm.design.document import model_from_doc
 from afm.model.controller import Controller
-from afm.protocols.loop import C_DF, C_REF, C_Z
-from afm.protocols.sweep import piecewise_slopes
+from afm.plans.loop import C_DF, C_REF, C_Z
+from afm.plans.sweep import piecewise_slopes
 from afm.synthesis.pid import ForcePID, SlopeSchedule, local_slope, tune_force_pid
 from afm_shared.schemas import DesignDocument
 

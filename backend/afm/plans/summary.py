@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from afm.protocols.supervisor import RunResult, margins
+from afm.plans.supervisor import RunResult, margins
 from afm.simulation import kernel as kn
 from afm_shared.schemas.loop import CONTROLLER_CODES
 

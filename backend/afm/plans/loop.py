@@ -1,7 +1,7 @@
 """The seam under the supervisor: what a plan needs from a loop, and the words the loop answers in.
 
-A plan (:mod:`afm.protocols.plan`) is executed by the
-:class:`~afm.protocols.supervisor.Supervisor` on anything that behaves as a
+A plan (:mod:`afm.plans.plan`) is executed by the
+:class:`~afm.plans.supervisor.Supervisor` on anything that behaves as a
 :class:`Loop`: it switches controllers, sets references and exit
 conditions, advances by samples and reports how the block ended, retracts,
 steps the coarse stage, and offers its readings. The simulated AFM

@@ -37,8 +37,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from afm.protocols.plan import Condition as Cond
-from afm.protocols.plan import ExitRule, Phase, Protocol, ProtocolError, Reference
+from afm.plans.plan import Condition as Cond
+from afm.plans.plan import ExitRule, Phase, Plan, PlanError, Reference
 from afm_shared.schemas import SWEEP_CSV_COLUMNS, SweepRequest
 
 APPROACH, RETRACT = 0, 1
@@ -72,7 +72,7 @@ def sweep_center(
 
     Raises
     ------
-    ProtocolError
+    PlanError
         The sine would leave the fine travel (below 0 or beyond it; the
         message names the size field the request gave), or no landing has
         located the force region yet.
@@ -81,7 +81,7 @@ def sweep_center(
     if req.center_m is not None:
         c = req.center_m
     elif threshold_z_m is None:
-        raise ProtocolError("no landing has located the force region yet: land the tip first or give center_m")
+        raise PlanError("no landing has located the force region yet: land the tip first or give center_m")
     else:
         top = threshold_z_m - top_margin_m
         if explored_m is not None and math.isfinite(explored_m):
@@ -93,14 +93,14 @@ def sweep_center(
         field = req.size_given_as
         size = f"range_m {2 * a * 1e9:.0f} nm" if field == "range_m" else f"amplitude_m {a * 1e9:.0f} nm"
         where = "" if req.center_m is not None else f" (top at the contact threshold {threshold_z_m * 1e9:.0f} nm)"
-        raise ProtocolError(
+        raise PlanError(
             f"the sweep {lo * 1e9:.0f}..{hi * 1e9:.0f} nm{where} leaves the fine travel "
             f"0..{fine_travel_m * 1e9:.0f} nm: reduce {size} or move center_m"
         )
     return c
 
 
-def sweep_protocol(req: SweepRequest, center_m: float, current_ref_m: float) -> Protocol:
+def sweep_plan(req: SweepRequest, center_m: float, current_ref_m: float) -> Plan:
     """The sweep as a plan: move to the bottom of the sine, sweep (recorded), come back, hold.
 
     Every phase runs on controller 2. The moves are ramps at the sweep's
@@ -121,7 +121,7 @@ def sweep_protocol(req: SweepRequest, center_m: float, current_ref_m: float) -> 
             exits=[ExitRule(when=Cond(signal="z_ref_m", op=op, value=end), next=nxt)],
         )
 
-    return Protocol(
+    return Plan(
         name="sweep",
         description=f"force-distance sweep: {req.cycles} cycles at {req.omega_rad_s:g} rad/s, "
         f"amplitude {req.amplitude_m * 1e9:.0f} nm (range {req.peak_to_peak_m * 1e9:.0f} nm peak to peak) "
@@ -268,7 +268,7 @@ def piecewise_slopes(z: np.ndarray, df: np.ndarray, n_segments: int = 6, min_poi
     is tuned on; its sign is kept (negative in the attractive region).
     """
     if z.size < min_points * 2:
-        raise ProtocolError("too few samples to extract the slopes of Delta-f(z)")
+        raise PlanError("too few samples to extract the slopes of Delta-f(z)")
     order = np.argsort(z)
     z, df = z[order], df[order]
     far = np.median(df[: max(z.size // 10, 1)])
@@ -282,7 +282,7 @@ def piecewise_slopes(z: np.ndarray, df: np.ndarray, n_segments: int = 6, min_poi
         if m.sum() >= min_points:
             slopes[i] = np.polyfit(z[m], df[m], 1)[0]
     if np.all(np.isnan(slopes)):
-        raise ProtocolError("no segment of Delta-f(z) has enough samples to fit a slope")
+        raise PlanError("no segment of Delta-f(z) has enough samples to fit a slope")
     steep = slopes[np.nanargmax(np.abs(slopes))]
     return Slopes(edges, slopes, float(steep))
 
@@ -361,7 +361,7 @@ def sweep_csv_rows(columns: dict[str, np.ndarray]) -> str:
 
 
 def read_sweep_csv(text: str) -> tuple[dict[str, str], dict[str, np.ndarray]]:
-    """Parse a sweep CSV back (metadata, columns); raises ProtocolError when malformed."""
+    """Parse a sweep CSV back (metadata, columns); raises PlanError when malformed."""
     meta: dict[str, str] = {}
     lines = text.splitlines()
     body = [ln for ln in lines if ln and not ln.startswith("#")]
@@ -370,10 +370,10 @@ def read_sweep_csv(text: str) -> tuple[dict[str, str], dict[str, np.ndarray]]:
             k, v = ln[2:].split(": ", 1)
             meta[k] = v
     if not body or body[0].split(",") != list(SWEEP_CSV_COLUMNS):
-        raise ProtocolError(f"not a sweep CSV: expected the header {','.join(SWEEP_CSV_COLUMNS)}")
+        raise PlanError(f"not a sweep CSV: expected the header {','.join(SWEEP_CSV_COLUMNS)}")
     rows = [ln.split(",") for ln in body[1:]]
     if any(len(r) != len(SWEEP_CSV_COLUMNS) for r in rows):
-        raise ProtocolError("sweep CSV has rows with the wrong number of columns")
+        raise PlanError("sweep CSV has rows with the wrong number of columns")
     cols: dict[str, np.ndarray] = {}
     try:
         for j, name in enumerate(SWEEP_CSV_COLUMNS):
@@ -384,7 +384,7 @@ def read_sweep_csv(text: str) -> tuple[dict[str, str], dict[str, np.ndarray]]:
             else:
                 cols[name] = np.array([float(r[j]) for r in rows])
     except ValueError as exc:
-        raise ProtocolError(f"sweep CSV has a bad value: {exc}") from None
+        raise PlanError(f"sweep CSV has a bad value: {exc}") from None
     return meta, cols
 
 
@@ -487,7 +487,7 @@ def hysteresis(
     """
     z, df, branch = np.asarray(z, float), np.asarray(df, float), np.asarray(branch, int)
     if z.size < 100:
-        raise ProtocolError("too few samples to measure the approach/retract hysteresis")
+        raise PlanError("too few samples to measure the approach/retract hysteresis")
     span = float(np.ptp(z))
     if n_bins is None:
         n_bins = int(np.clip(round(span / HYST_BIN_TARGET_M), HYST_MIN_BINS, HYST_MAX_BINS))
@@ -497,7 +497,7 @@ def hysteresis(
     diff = app - ret
     ok = np.isfinite(diff)
     if not ok.any():
-        raise ProtocolError("the approach and retract branches share no position bin")
+        raise PlanError("the approach and retract branches share no position bin")
     far_z = np.quantile(z, far_fraction)
     # residual about the mean of the sample's own bin and branch: noise, not the curve's slope
     own = np.where(branch == APPROACH, app[idx], ret[idx])
@@ -597,12 +597,12 @@ def run_sweep(sim, req: SweepRequest, threshold_z_m: float | None, detection_z_m
 
     Raises
     ------
-    ProtocolError
+    PlanError
         The sine leaves the fine travel.
     RuntimeError
         The sweep did not complete (``SweepIncomplete``, the message says why).
     """
-    from afm.protocols.supervisor import Supervisor  # here: the supervisor imports the plan format too
+    from afm.plans.supervisor import Supervisor  # here: the supervisor imports the plan format too
     from afm.simulation import kernel as kn
 
     step_m = sim.design.actuator.limits.encoder_resolution_m
@@ -616,7 +616,7 @@ def run_sweep(sim, req: SweepRequest, threshold_z_m: float | None, detection_z_m
     )
     started = sim.time_s
     sim.reset_min_gap()
-    res = Supervisor(sim, sweep_protocol(req, center, sim.z_ref_m), keep_records=False).run()
+    res = Supervisor(sim, sweep_plan(req, center, sim.z_ref_m), keep_records=False).run()
     data = res.recorded_phases.get("sweep")
     if data is None or res.state not in ("landed", "done"):
         raise SweepIncomplete(f"the sweep did not complete: {res.message}")
@@ -698,10 +698,10 @@ def land_and_run_sweep(design, req: SweepRequest, config, model=None) -> SweepRu
     """Land the tip on a new simulator (Protocol III steps 1-2), then :func:`run_sweep`.
 
     A request whose given ``center_m`` leaves the fine travel is refused
-    before anything runs (``ProtocolError``); a landing or sweep that does
+    before anything runs (``PlanError``); a landing or sweep that does
     not complete raises :class:`SweepIncomplete`.
     """
-    from afm.protocols.runs import land  # here: runs imports this module
+    from afm.plans.runs import land  # here: runs imports this module
     from afm.simulation.engine import Simulator
 
     fine = design.actuator.limits.fine_travel_m

@@ -23,8 +23,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from afm.errors import AFMError
-from afm.protocols import tuning
-from afm.protocols.loop import (
+from afm.plans import tuning
+from afm.plans.loop import (
     C_DF,
     CRASHED,
     EXITED,
@@ -36,7 +36,7 @@ from afm.protocols.loop import (
     Loop,
     SimulationDiverged,
 )
-from afm.protocols.plan import Action, Anchored, Condition, ExitRule, Phase, Protocol, Reference
+from afm.plans.plan import Action, Anchored, Condition, ExitRule, Phase, Plan, Reference
 
 #: how long the retracted state must hold before the safety rules re-arm (s): the PLL's output shows the Delta-f
 #: that tripped for three time constants (17.5 ms each) after the tip has left; re-armed earlier, the rules trip
@@ -121,8 +121,8 @@ class Supervisor:
     Parameters
     ----------
     sim : Loop
-        The loop the plan runs on (:class:`afm.protocols.loop.Loop`: the simulator, or the emulator's).
-    protocol : Protocol
+        The loop the plan runs on (:class:`afm.plans.loop.Loop`: the simulator, or the emulator's).
+    protocol : Plan
     stop_before_force : bool
         Live operation: do not enter force-control phases by script; the
         run stays in the landed phase until the operator moves the selector.
@@ -139,7 +139,7 @@ class Supervisor:
     def __init__(
         self,
         sim: Loop,
-        protocol: Protocol,
+        protocol: Plan,
         *,
         stop_before_force: bool = False,
         on_event: Callable[[Event], None] | None = None,

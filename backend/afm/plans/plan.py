@@ -12,7 +12,7 @@ runs). The engine only executes; a user composes a new protocol by writing a
 file like the bundled ``protocol-*.json``.
 
 Files written before phases declared their mode are migrated when read
-(:func:`migrate_protocol`): a phase without ``mode`` gets the one its name had
+(:func:`migrate_plan`): a phase without ``mode`` gets the one its name had
 in the product's own plans; any other name must say its mode.
 
 Safety rules (crash limit, global abort, travel limit, watchdog, coarse-step
@@ -60,7 +60,7 @@ PhaseMode = Literal[
 ]
 
 
-class ProtocolError(AFMError):
+class PlanError(AFMError):
     """A protocol that cannot run as written."""
 
 
@@ -192,11 +192,11 @@ class Excitation(_Strict):
 
         Raises
         ------
-        ProtocolError
+        PlanError
             ``f_max_hz`` at or above the loop's Nyquist frequency.
         """
         if self.f_max_hz >= 0.5 / dt_s:
-            raise ProtocolError(
+            raise PlanError(
                 f"the excitation's f_max_hz {self.f_max_hz:g} Hz is at or above the loop's Nyquist frequency "
                 f"{0.5 / dt_s:g} Hz"
             )
@@ -262,7 +262,7 @@ class Scenario(_Strict):
         return config.model_copy(update=upd)
 
 
-class Protocol(_Strict):
+class Plan(_Strict):
     format: str = PROTOCOL_FORMAT
     name: str = Field(min_length=1, max_length=64)
     description: str = ""
@@ -272,7 +272,7 @@ class Protocol(_Strict):
     scenario: Scenario = Scenario()
 
     @model_validator(mode="after")
-    def _graph(self) -> Protocol:
+    def _graph(self) -> Plan:
         if self.format != PROTOCOL_FORMAT:
             raise ValueError(f"format must be {PROTOCOL_FORMAT!r}, got {self.format!r}")
         names = [p.name for p in self.phases]
@@ -302,7 +302,7 @@ class Protocol(_Strict):
                 vals += [r.center - amp, r.center + amp]
             for v in vals:
                 if not 0.0 <= v <= fine_travel_m:
-                    raise ProtocolError(
+                    raise PlanError(
                         f"phase {p.name!r}: reference {v * 1e9:.1f} nm is outside the fine travel "
                         f"0..{fine_travel_m * 1e9:.0f} nm"
                     )
@@ -311,7 +311,7 @@ class Protocol(_Strict):
         for p in self.phases:
             if p.name == name:
                 return p
-        raise ProtocolError(f"unknown phase {name!r}")
+        raise PlanError(f"unknown phase {name!r}")
 
     def phase_index(self, name: str) -> int:
         return [p.name for p in self.phases].index(name)
@@ -323,7 +323,7 @@ def _bundled(folder: str) -> dict[str, Path]:
     return {p.name.removesuffix(".json"): Path(str(p)) for p in where.iterdir() if p.name.endswith(".json")}
 
 
-def preset_protocols() -> list[str]:
+def preset_plans() -> list[str]:
     """The paper's protocols, bundled: ``protocol-i``, ``protocol-ii``, ``protocol-iii``."""
     return sorted(_bundled(""))
 
@@ -333,12 +333,12 @@ def experiment_plans() -> list[str]:
     return sorted(_bundled("experiments"))
 
 
-def preset_protocol_documents() -> dict[str, dict]:
+def preset_plan_documents() -> dict[str, dict]:
     """Every bundled plan (the paper's protocols and the experiments) as data, by name: what a backend uploads."""
-    return {name: load_protocol(name).model_dump(mode="json") for name in preset_protocols() + experiment_plans()}
+    return {name: load_plan(name).model_dump(mode="json") for name in preset_plans() + experiment_plans()}
 
 
-def load_protocol(name_or_path: str | Path) -> Protocol:
+def load_plan(name_or_path: str | Path) -> Plan:
     """A bundled plan by name (``protocol-i`` .. ``protocol-iii``, ``identification``) or a user's file."""
     s = str(name_or_path)
     bundled = {**_bundled(""), **_bundled("experiments")}
@@ -347,11 +347,11 @@ def load_protocol(name_or_path: str | Path) -> Protocol:
     else:
         p = Path(s)
         if not p.suffix == ".json" and not p.exists():
-            raise ProtocolError(
-                f"unknown protocol {s!r}; presets: {', '.join(preset_protocols())}, experiments: "
+            raise PlanError(
+                f"unknown protocol {s!r}; presets: {', '.join(preset_plans())}, experiments: "
                 f"{', '.join(experiment_plans())}, or a .json file"
             )
-    return parse_protocol(read_json(p, "protocol file", ProtocolError), str(p))
+    return parse_plan(read_json(p, "protocol file", PlanError), str(p))
 
 
 #: the mode each phase name of the product's own plans had before phases declared it (Protocols I-III, the
@@ -367,13 +367,13 @@ LEGACY_MODES: dict[str, str] = {
 }  # fmt: skip
 
 
-def migrate_protocol(raw: dict) -> dict:
+def migrate_plan(raw: dict) -> dict:
     """``raw`` with a ``mode`` for every phase that lacks one, from :data:`LEGACY_MODES` (a copy; no I/O).
 
     A phase whose name is not in the table keeps no mode, and validation then
     names it: only its author knows what it does.
 
-    >>> migrate_protocol({"phases": [{"name": "extend"}, {"name": "mine", "mode": "landing"}]})["phases"]
+    >>> migrate_plan({"phases": [{"name": "extend"}, {"name": "mine", "mode": "landing"}]})["phases"]
     [{'name': 'extend', 'mode': 'approaching'}, {'name': 'mine', 'mode': 'landing'}]
     """
     phases = raw.get("phases")
@@ -387,14 +387,14 @@ def migrate_protocol(raw: dict) -> dict:
     return {**raw, "phases": out}
 
 
-def with_exit_hold(plan: Protocol, hold_s: float, selects: Callable[[Phase, ExitRule], bool]) -> Protocol:
+def with_exit_hold(plan: Plan, hold_s: float, selects: Callable[[Phase, ExitRule], bool]) -> Plan:
     """The plan with the hold of every exit that ``selects(phase, exit)`` set to ``hold_s`` (``inf``: never fires).
 
     For studies of a rule's hold (``afm.studies.clearance``, ``afm.studies.landings``); the plan is not changed.
 
     Examples
     --------
-    >>> plan = load_protocol("protocol-ii")
+    >>> plan = load_plan("protocol-ii")
     >>> slow = with_exit_hold(plan, 0.2, lambda ph, e: e.event == "contact_detected")
     >>> [e.when.hold_s for ph in slow.phases for e in ph.exits if e.event == "contact_detected"]
     [0.2]
@@ -414,10 +414,10 @@ def with_exit_hold(plan: Protocol, hold_s: float, selects: Callable[[Phase, Exit
     return plan.model_copy(update={"phases": phases})
 
 
-def parse_protocol(raw: object, source: str = "protocol") -> Protocol:
-    """Validate an already-parsed protocol (files without phase modes migrated first, :func:`migrate_protocol`)."""
+def parse_plan(raw: object, source: str = "protocol") -> Plan:
+    """Validate an already-parsed protocol (files without phase modes migrated first, :func:`migrate_plan`)."""
     if isinstance(raw, dict):
-        raw = migrate_protocol(raw)
+        raw = migrate_plan(raw)
         phases = raw.get("phases")
         unsaid = (
             [p.get("name") for p in phases if isinstance(p, dict) and "mode" not in p]
@@ -425,8 +425,8 @@ def parse_protocol(raw: object, source: str = "protocol") -> Protocol:
             else []
         )
         if unsaid:
-            raise ProtocolError(
+            raise PlanError(
                 f'{source}: phase(s) {", ".join(map(repr, unsaid))} declare no mode: give each a "mode", the '
                 f"operator mode while it runs (one of {', '.join(get_args(PhaseMode))})"
             )
-    return validate_document(raw, Protocol, ProtocolError, source, "a protocol")
+    return validate_document(raw, Plan, PlanError, source, "a protocol")

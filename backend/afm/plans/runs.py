@@ -12,11 +12,11 @@ from afm.design.hybrid import HybridController
 from afm.errors import AFMError
 from afm.model.controller import Controller
 from afm.model.plant import PlantModel
-from afm.protocols.plan import Protocol, load_protocol
-from afm.protocols.summary import CONTROLLER_NAMES, summarize
-from afm.protocols.supervisor import RunResult, Supervisor
-from afm.protocols.sweep import loop_area, piecewise_slopes, sweep_center, sweep_columns, sweep_protocol
-from afm.protocols.sweep import write_sweep_csv as _write_sweep_csv
+from afm.plans.plan import Plan, load_plan
+from afm.plans.summary import CONTROLLER_NAMES, summarize
+from afm.plans.supervisor import RunResult, Supervisor
+from afm.plans.sweep import loop_area, piecewise_slopes, sweep_center, sweep_columns, sweep_plan
+from afm.plans.sweep import write_sweep_csv as _write_sweep_csv
 from afm.simulation import kernel as kn
 from afm.simulation.config import SimConfig
 from afm.simulation.engine import SimulationDiverged, Simulator
@@ -58,9 +58,9 @@ def settling_specs(design: DesignDocument) -> dict[str, float]:
     }
 
 
-def run_protocol(
+def run_plan(
     design: DesignDocument | HybridController,
-    protocol: Protocol,
+    protocol: Plan,
     model: PlantModel | None,
     config: SimConfig,
     *,
@@ -78,7 +78,7 @@ def run_protocol(
 
     Raises
     ------
-    ProtocolError
+    PlanError
         A reference outside the fine travel (before anything runs).
     """
     sim = Simulator(
@@ -147,7 +147,7 @@ def land(sim: Simulator, on_event=None) -> Supervisor:
     The rows are not kept (a woodpecker approach from far away lasts minutes of
     simulated time); the recorded characterisation phases are.
     """
-    sup = Supervisor(sim, load_protocol("protocol-iii"), stop_before_force=True, on_event=on_event, keep_records=False)
+    sup = Supervisor(sim, load_plan("protocol-iii"), stop_before_force=True, on_event=on_event, keep_records=False)
     sup.run()
     return sup
 
@@ -159,7 +159,7 @@ def land_and_sweep(
 
     Raises
     ------
-    ProtocolError
+    PlanError
         A given ``center_m`` puts the sine outside the fine travel (checked before the landing).
     RunIncomplete
         The landing or the sweep did not complete (the message says why).
@@ -181,7 +181,7 @@ def land_and_sweep(
         explored_decay_m_per_s=sim.guard.explored_decay_m_per_s,
     )
     started = sim.time_s
-    sup = Supervisor(sim, sweep_protocol(req, center, sim.z_ref_m), keep_records=False)
+    sup = Supervisor(sim, sweep_plan(req, center, sim.z_ref_m), keep_records=False)
     res = sup.run()
     data = res.recorded_phases.get("sweep")
     if data is None or res.state not in ("landed", "done"):

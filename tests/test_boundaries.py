@@ -7,6 +7,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _imports(folder: Path) -> list[tuple[Path, str]]:
+    assert folder.is_dir(), f"{folder} is not a folder: a rule about a moved package would hold of nothing"
     found = []
     for path in folder.rglob("*.py"):
         for node in ast.walk(ast.parse(path.read_text(), str(path))):
@@ -48,7 +49,8 @@ def test_the_numerical_floors_import_only_downward():
 def test_the_supervisor_knows_the_loop_only_through_its_seam():
     # afm.plans.loop is the one door: the supervisor runs plans on any Loop, not on the simulator's insides;
     # the synthesis it needs (the PID tuning) runs in afm.plans.tuning, off the loop thread
-    path = ROOT / "backend" / "afm" / "protocols" / "supervisor.py"
+    path = ROOT / "backend" / "afm" / "plans" / "supervisor.py"
+    assert path.is_file(), path  # a rule about a file that moved would otherwise hold of nothing
     found = [m for p, m in _imports(path.parent) if p == path]
     assert "afm.plans.loop" in found
     assert not [m for m in found if m.startswith(("afm.simulation", "afm.targets", "afm.synthesis"))], found

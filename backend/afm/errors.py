@@ -23,3 +23,7 @@ class DesignFileError(AFMError):
 
 class SynthesisError(AFMError):
     """The synthesis could not produce a controller (not: specs unmet)."""
+
+
+class RunIncomplete(AFMError):
+    """A simulated run went through but did not reach its goal (no landing, an interrupted sweep): not a bad input."""

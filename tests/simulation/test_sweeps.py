@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
+from afm.errors import RunIncomplete
 from afm.plans import PlanError
-from afm.plans.runs import RunIncomplete, land_and_sweep
+from afm.plans.runs import land_and_sweep
 from afm.plans.sweep import (
     APPROACH,
     RETRACT,

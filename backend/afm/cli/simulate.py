@@ -32,7 +32,7 @@ from pathlib import Path
 
 from afm.cli import check_output_file
 from afm.cli.progress import ProgressPrinter
-from afm.errors import AFMError
+from afm.errors import AFMError, RunIncomplete
 
 
 def register(sub) -> None:
@@ -230,7 +230,6 @@ def run_sweep_cmd(args) -> int:
     from afm.plans.sweep import (
         FIG19_OMEGAS_RAD_S,
         FIG19_RANGES_M,
-        SweepIncomplete,
         fig19_figure,
         land_and_run_sweep,
     )
@@ -273,7 +272,7 @@ def run_sweep_cmd(args) -> int:
     for req in reqs:
         try:
             run = land_and_run_sweep(design, req, config)
-        except (SweepIncomplete, SimulationDiverged) as exc:  # it ran, and failed: not a bad input
+        except (RunIncomplete, SimulationDiverged) as exc:  # it ran, and failed: not a bad input
             print(f"afm sweep: {exc}", file=sys.stderr)
             return 1
         runs.append(run)

@@ -2,30 +2,22 @@
 
 from __future__ import annotations
 
-import datetime as _dt
 from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
 
 from afm.design.hybrid import HybridController
-from afm.errors import AFMError
 from afm.model.controller import Controller
 from afm.model.plant import PlantModel
 from afm.plans.plan import Plan, load_plan
 from afm.plans.summary import CONTROLLER_NAMES, summarize
 from afm.plans.supervisor import RunResult, Supervisor
-from afm.plans.sweep import loop_area, piecewise_slopes, sweep_center, sweep_columns, sweep_plan
-from afm.plans.sweep import write_sweep_csv as _write_sweep_csv
+from afm.plans.sweep import land_and_run_sweep
 from afm.simulation import kernel as kn
 from afm.simulation.config import SimConfig
 from afm.simulation.engine import SimulationDiverged, Simulator
 from afm_shared.schemas import DesignDocument, SweepRequest
-
-
-class RunIncomplete(AFMError):
-    """A simulated run went through but did not reach its goal (no landing, an interrupted sweep)."""
-
 
 RUN_COLUMNS = ("time_s", "z_ref_m", "z_m", "delta_f_hz", "u_v", "controller", "phase", "z_true_m", "gap_m", "coarse_m")
 
@@ -157,6 +149,10 @@ def land_and_sweep(
 ) -> tuple[str, dict]:
     """Land the tip, then record one characterisation sweep; returns the CSV text and figures.
 
+    The ``afm sweep`` path (:func:`afm.plans.sweep.land_and_run_sweep`), its
+    figures as a dict: ``n_samples``, ``max_slope_hz_per_m``,
+    ``loop_area_hz_m``, ``center_m``, ``columns``.
+
     Raises
     ------
     PlanError
@@ -166,59 +162,12 @@ def land_and_sweep(
     SimulationDiverged
         The simulation produced a non-finite value.
     """
-    fine = design.actuator.limits.fine_travel_m
-    if req.center_m is not None:
-        sweep_center(req, None, fine)  # a bad request is refused before anything runs
-    sim = Simulator(design, model, config)
-    landing = land(sim)
-    if landing.state != "landed":
-        raise RunIncomplete(f"the landing did not complete: {landing.message}")
-    center = sweep_center(
-        req,
-        landing.threshold_z,
-        fine,
-        explored_m=sim.explored_m,
-        explored_decay_m_per_s=sim.guard.explored_decay_m_per_s,
-    )
-    started = sim.time_s
-    sup = Supervisor(sim, sweep_plan(req, center, sim.z_ref_m), keep_records=False)
-    res = sup.run()
-    data = res.recorded_phases.get("sweep")
-    if data is None or res.state not in ("landed", "done"):
-        raise RunIncomplete(f"the sweep did not complete: {res.message}")
-    step = max(1, round(1.0 / (sim.dt * req.record_rate_hz)))
-    data = data[::step]  # the record's rate
-    cols = sweep_columns(
-        data[:, kn.C_T],
-        data[:, kn.C_REF],
-        data[:, kn.C_Z],
-        data[:, kn.C_DF],
-        data[:, kn.C_U],
-        req.omega_rad_s,
-        req.detrend,
-    )
-    slopes = piecewise_slopes(cols["z_m"][cols["branch"] == 0], cols["delta_f_detrended_hz"][cols["branch"] == 0])
-    area = loop_area(cols["z_m"], cols["delta_f_detrended_hz"], cols["branch"])
-    meta = {
-        "design": design.name,
-        "model": sim.model.label(),
-        "omega_rad_s": req.omega_rad_s,
-        "amplitude_m": req.amplitude_m,
-        "cycles": req.cycles,
-        "record_rate_hz": 1.0 / (sim.dt * step),
-        "center_m": center,
-        "detection_z_m": landing.detection_z,
-        "threshold_z_m": landing.threshold_z,
-        "start_time_s": started,
-        "written": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
-        "max_slope_hz_per_m": slopes.max_slope_hz_per_m,
-        "source": "simulation (afm sweep)",
-    }
+    run = land_and_run_sweep(design, req, config, model)
     info = {
-        "n_samples": int(cols["time_s"].size),
-        "max_slope_hz_per_m": slopes.max_slope_hz_per_m,
-        "loop_area_hz_m": area,
-        "center_m": center,
-        "columns": cols,
+        "n_samples": int(run.columns["time_s"].size),
+        "max_slope_hz_per_m": run.max_slope_hz_per_m,
+        "loop_area_hz_m": run.loop_area_hz_m,
+        "center_m": run.center_m,
+        "columns": run.columns,
     }
-    return _write_sweep_csv(cols, meta), info
+    return run.text, info

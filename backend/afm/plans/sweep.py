@@ -37,6 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from afm.errors import RunIncomplete
 from afm.plans.plan import Condition as Cond
 from afm.plans.plan import ExitRule, Phase, Plan, PlanError, Reference
 from afm_shared.schemas import SWEEP_CSV_COLUMNS, SweepRequest
@@ -600,7 +601,7 @@ def run_sweep(sim, req: SweepRequest, threshold_z_m: float | None, detection_z_m
     PlanError
         The sine leaves the fine travel.
     RuntimeError
-        The sweep did not complete (``SweepIncomplete``, the message says why).
+        The sweep did not complete (``RunIncomplete``, the message says why).
     """
     from afm.plans.supervisor import Supervisor  # here: the supervisor imports the plan format too
     from afm.simulation import kernel as kn
@@ -619,7 +620,7 @@ def run_sweep(sim, req: SweepRequest, threshold_z_m: float | None, detection_z_m
     res = Supervisor(sim, sweep_plan(req, center, sim.z_ref_m), keep_records=False).run()
     data = res.recorded_phases.get("sweep")
     if data is None or res.state not in ("landed", "done"):
-        raise SweepIncomplete(f"the sweep did not complete: {res.message}")
+        raise RunIncomplete(f"the sweep did not complete: {res.message}")
     probe = sim.probe
     touch = float(probe.periodic_contact_gap_m)
     min_gap = float(sim.min_gap_m)
@@ -690,16 +691,12 @@ def run_sweep(sim, req: SweepRequest, threshold_z_m: float | None, detection_z_m
     )
 
 
-class SweepIncomplete(RuntimeError):
-    """The landing or the sweep ran and did not complete (not a bad input)."""
-
-
 def land_and_run_sweep(design, req: SweepRequest, config, model=None) -> SweepRun:
     """Land the tip on a new simulator (Protocol III steps 1-2), then :func:`run_sweep`.
 
     A request whose given ``center_m`` leaves the fine travel is refused
     before anything runs (``PlanError``); a landing or sweep that does
-    not complete raises :class:`SweepIncomplete`.
+    not complete raises :class:`RunIncomplete`.
     """
     from afm.plans.runs import land  # here: runs imports this module
     from afm.simulation.engine import Simulator
@@ -710,7 +707,7 @@ def land_and_run_sweep(design, req: SweepRequest, config, model=None) -> SweepRu
     sim = Simulator(design, model, config)
     landing = land(sim)
     if landing.state != "landed":
-        raise SweepIncomplete(f"the landing did not complete: {landing.message}")
+        raise RunIncomplete(f"the landing did not complete: {landing.message}")
     return run_sweep(sim, req, landing.threshold_z, landing.detection_z)
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import math
 import os
@@ -352,11 +353,25 @@ def test_every_thread_of_the_emulator_runs_with_its_loops_scheduling(raw_clients
         c = raw_clients(em.port)
         assert c.request(lambda i: upload.model_copy(update={"id": i}))["type"] == "ack"  # the loop runs
         tasks = Path(f"/proc/{em.proc.process.pid}/task")
-        policies = {int(t.name): os.sched_getscheduler(int(t.name)) for t in tasks.iterdir()}
+
+        def policies() -> dict[int, int]:
+            out = {}
+            for t in tasks.iterdir():
+                with contextlib.suppress(ProcessLookupError):  # a thread that ended meanwhile
+                    out[int(t.name)] = os.sched_getscheduler(int(t.name))
+            return out
+
+        # the warm-up thread (normal scheduling: it starts before the connection threads ask for real time) is
+        # joined before the upload's ack, but its OS thread may linger in /proc for a moment after the join: a
+        # thread whose policy differs must still be there after a while to count (a fresh run met the lingering one)
+        seen, deadline = policies(), time.monotonic() + 10.0
+        while len(set(seen.values())) > 1 and time.monotonic() < deadline:
+            time.sleep(0.1)
+            seen = policies()
         # the main thread, the watchdog, the connection's reader, writer and commands threads and the loop's
-        assert len(policies) >= 6, policies
+        assert len(seen) >= 6, seen
         # real-time where the system grants it (this machine: root), normal for all where it does not
-        assert len(set(policies.values())) == 1, policies
+        assert len(set(seen.values())) == 1, seen
         assert c.request(lambda i: Ping(id=i, t=0.0))["type"] == "ack"
 
 

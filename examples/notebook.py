@@ -5,8 +5,8 @@
 # Every object is the product's own: the hybrid controller (`HybridController`: controllers 1
 # and 2, compensators, force PID), the 90-model set, a `Controller`, the simulated AFM; the
 # short way in is the four functions of `afm` (`synthesise`, `analyse`, `simulate`, `sweep`).
-# Run it whole with `python examples/notebook.py [OUT_DIR]`; the test suite does
-# (tests/test_notebook.py).
+# Run it whole with `python examples/notebook.py [OUT_DIR] [--synthesise]`; the test suite does,
+# synthesising (tests/test_notebook.py).
 
 # %%
 import sys
@@ -25,26 +25,28 @@ from afm.design.document import model_from_doc, models_from_doc
 from afm.simulation import kernel as kn
 from afm.simulation.config import load_sim_config
 
-out = Path(sys.argv[1] if len(sys.argv) > 1 else "notebook-out")
+args = [a for a in sys.argv[1:] if a != "--synthesise"]
+synthesise = "--synthesise" in sys.argv[1:]  # in a notebook: set it by hand
+out = Path(args[0] if args else "notebook-out")
 out.mkdir(parents=True, exist_ok=True)
 
 # %% [markdown]
 # ## 1. The design of the paper preset
 #
-# `afm.synthesise("paper")` synthesises it (about 25 s on two cores: controllers 1 and 2 by
+# `afm.synthesise("paper")` synthesises it (about 12 s on two cores: controllers 1 and 2 by
 # multimodel eigenstructure assignment with the Fig. 8 search, the compensators, the force PID,
 # the H-infinity baseline) and returns the `HybridController`. The product ships its result, and
-# `tests/synthesis/test_cli.py` proves that the shipped document is what the preset produces;
-# reading it keeps this script quick (uncomment the synthesis to run it).
+# `tests/design/test_cli.py` proves that the shipped document is what the preset produces:
+# without `synthesise`, the script reads it instead.
 
 # %%
-# hybrid = afm.synthesise("paper")
-hybrid = HybridController.from_document(load_design())
+hybrid = afm.synthesise("paper") if synthesise else HybridController.from_document(load_design())
 doc = hybrid.document
 models = models_from_doc(doc)
 c2 = hybrid.c2
 spec2 = doc.spec.c2.specs
-print(f"design {doc.name!r}: c2 of order {c2.order}; {len(models.models)} models")
+how = "synthesised" if synthesise else "read from the shipped document"
+print(f"design {doc.name!r} ({how}): c2 of order {c2.order}; {len(models.models)} models")
 
 # %% [markdown]
 # ## 2. Controller 2 on the 90 models (exact step responses)

@@ -12,7 +12,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_the_notebook_designs_analyses_changes_c2_simulates_and_plots(tmp_path):
     r = subprocess.run(
-        [sys.executable, str(ROOT / "examples" / "notebook.py"), str(tmp_path / "out")],
+        [sys.executable, str(ROOT / "examples" / "notebook.py"), str(tmp_path / "out"), "--synthesise"],
         capture_output=True,
         text=True,
         timeout=300,
@@ -20,6 +20,7 @@ def test_the_notebook_designs_analyses_changes_c2_simulates_and_plots(tmp_path):
     )
     assert r.returncode == 0, r.stderr
     out = r.stdout
+    assert "design 'paper' (synthesised)" in out, out  # from the preset, as a notebook user would design
     assert "90/90 stable" in out
     settling = [float(x) for x in re.findall(r"worst settling ([0-9.]+) ms", out)]
     assert len(settling) == 2 and settling[1] > settling[0]  # half the gain: a slower loop, by the analysis

@@ -128,7 +128,7 @@ def analyse(
     from afm.analysis import step_analysis
     from afm.design import HybridController, load_design, models_from_doc
 
-    hybrid = HybridController.from_document(load_design()) if design_doc is None else design_doc
+    hybrid = design_doc if design_doc is not None else load_design()
     if not isinstance(hybrid, HybridController):
         hybrid = HybridController.from_document(hybrid)
     doc = hybrid.document

@@ -26,7 +26,8 @@ from afm_shared.schemas import DesignDocument
 if TYPE_CHECKING:  # the PID's module brings the step analysis (scipy): imported where a PID is made
     from afm.synthesis.pid import ForcePID
 
-#: the switched controllers, by the name the plans, the selector and the document use
+#: the switched controllers, by the name the plans, the selector and the document use (the simulator's online
+#: index is the position here)
 SWITCHED = ("c1", "c2")
 _MATRICES = ("Ac", "Bcy", "Bcr", "Cc", "Dcy", "Dcr", "Bcu")
 
@@ -101,9 +102,10 @@ class HybridController:
 
     def changed_by_hand(self) -> list[str]:
         """The names of the switched controllers and compensators that differ from the document's."""
-        recorded = HybridController.from_document(self.document)
-        changed = [c for c in SWITCHED if not _same_controller(getattr(self, c), getattr(recorded, c))]
-        return changed + [f"compensator of {c}" for c in SWITCHED if self.compensators[c] != recorded.compensators[c]]
+        doc = self.document
+        comps = compensators_from_doc(doc)
+        changed = [c for c in SWITCHED if not _same_controller(getattr(self, c), controller_from_doc(getattr(doc, c)))]
+        return changed + [f"compensator of {c}" for c in SWITCHED if self.compensators[c] != comps[c]]
 
     def to_document(self) -> DesignDocument:
         """The design document of the synthesis: what ``save_design`` writes and ``afm serve`` loads.

@@ -67,6 +67,12 @@ def force_pid_of(tuned: dict) -> ForcePID:
     What the supervisor keeps to rescale the gains when the setpoint moves (:meth:`SlopeSchedule.pid_for`).
     """
     return ForcePID(
-        tuned["kp_m_per_hz"], tuned["ki_m_per_hz_s"], 0.0, 1e-3, tuned["slope_hz_per_m"], tuned["phase_margin_deg"],
-        0.0, tuned["response_time_s"],
-    )  # fmt: skip
+        kp_m_per_hz=tuned["kp_m_per_hz"],
+        ki_m_per_hz_s=tuned["ki_m_per_hz_s"],
+        kd_m_s_per_hz=0.0,
+        derivative_filter_s=1e-3,
+        slope_hz_per_m=tuned["slope_hz_per_m"],
+        phase_margin_deg=tuned["phase_margin_deg"],
+        crossover_rad_s=0.0,
+        response_time_s=tuned["response_time_s"],
+    )

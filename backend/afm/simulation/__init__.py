@@ -17,16 +17,7 @@ The shipped probe's frequency shift 100 nm from the sample, where the landings d
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 from afm.exports import lazy_exports
-
-if TYPE_CHECKING:
-    from afm.simulation.config import SimConfig, load_sim_config, parse_sim_config
-    from afm.simulation.engine import Exit, Record, SensorFault, SimulationDiverged, Simulator
-    from afm.simulation.guard import CrashGuard
-    from afm.simulation.pll import PllModel, pll_discrete
-    from afm.simulation.probe import ProbeParams, delta_f_of_gap, load_probe, parse_probe, tip_force
 
 #: each exported name and the module that defines it
 _EXPORTS = {
@@ -48,24 +39,7 @@ _EXPORTS = {
     "tip_force": "probe",
 }
 
-__all__ = [
-    "CrashGuard",
-    "Exit",
-    "PllModel",
-    "ProbeParams",
-    "Record",
-    "SensorFault",
-    "SimConfig",
-    "SimulationDiverged",
-    "Simulator",
-    "delta_f_of_gap",
-    "load_probe",
-    "load_sim_config",
-    "parse_probe",
-    "parse_sim_config",
-    "pll_discrete",
-    "tip_force",
-]
+__all__ = sorted(_EXPORTS)
 
 
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from afm.design.document import compensators_from_doc, controller_from_doc, model_from_doc
-from afm.design.hybrid import HybridController
+from afm.design.hybrid import SWITCHED, HybridController
 from afm.errors import AFMError
 from afm.model.actuator import load_actuator
 from afm.model.controller import Controller
@@ -43,7 +43,7 @@ from afm.simulation.probe import DeltaFTable, ProbeParams, curve_landmarks, delt
 from afm.synthesis.compensator import Compensator
 from afm_shared.schemas import ActuatorFile, DesignDocument
 
-CONTROLLERS = ("c1", "c2")
+CONTROLLERS = SWITCHED  # index: the kernel's online-controller state
 SIGNALS = {
     "z_m": kn.S_Z,
     "delta_f_hz": kn.S_DF,

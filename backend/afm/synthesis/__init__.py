@@ -18,16 +18,7 @@ Examples
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 from afm.exports import lazy_exports
-
-if TYPE_CHECKING:
-    from afm.synthesis.compensator import Compensator, design_compensator
-    from afm.synthesis.esa import Assignment, ObserverBlock, esa_controller, modal_observer, solve_gains
-    from afm.synthesis.hinf import hinf_controller
-    from afm.synthesis.pid import ForcePID, tune_force_pid
-    from afm.synthesis.robustify import ControllerResult, synthesize_controller
 
 #: each exported name and the module that defines it
 _EXPORTS = {
@@ -45,20 +36,7 @@ _EXPORTS = {
     "synthesize_controller": "robustify",
 }
 
-__all__ = [
-    "Assignment",
-    "Compensator",
-    "ControllerResult",
-    "ForcePID",
-    "ObserverBlock",
-    "design_compensator",
-    "esa_controller",
-    "hinf_controller",
-    "modal_observer",
-    "solve_gains",
-    "synthesize_controller",
-    "tune_force_pid",
-]
+__all__ = sorted(_EXPORTS)
 
 
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())

@@ -12,8 +12,6 @@ which events deserve a notification. ``tests/ui`` checks them directly.
 
 from __future__ import annotations
 
-import csv
-import io
 import math
 import time
 from collections import deque
@@ -33,6 +31,7 @@ from afm_shared.schemas import (
     split_binary_frame,
 )
 from afm_shared.schemas.loop import FLAG_RECORDING, TELEMETRY_COLUMNS
+from afm_shared.sweep_csv import RETRACT, read_sweep_csv
 
 from .display import ForceRegion, length, region_label
 
@@ -349,32 +348,18 @@ class SweepTrace:
         return result
 
 
-def parse_sweep_csv(text: str) -> tuple[dict[str, str], dict[str, np.ndarray]]:
-    """Metadata (``# key: value`` lines) and columns of a sweep CSV (``GET /api/sweeps/{id}.csv``).
+def recorded_curves(csv_text: str, n_bins: int = 200) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The binned approach/retract curves of a recorded sweep's CSV (``GET /api/sweeps/{id}.csv``).
 
-    Numeric columns become float arrays; ``branch`` stays an array of strings.
+    Drawn on the detrended Delta-f, as the live curve of a sweep is.
+
+    Raises
+    ------
+    SweepCSVError
+        The text is not an approach/retract CSV (:func:`afm_shared.sweep_csv.read_sweep_csv`).
     """
-    meta: dict[str, str] = {}
-    body = []
-    for line in text.splitlines():
-        if line.startswith("#"):
-            key, sep, value = line[1:].partition(":")
-            if sep:
-                meta[key.strip()] = value.strip()
-        elif line.strip():
-            body.append(line)
-    rows = list(csv.reader(io.StringIO("\n".join(body))))
-    if not rows:
-        return meta, {}
-    header, data = rows[0], rows[1:]
-    cols: dict[str, np.ndarray] = {}
-    for j, name in enumerate(header):
-        values = [r[j] for r in data]
-        try:
-            cols[name] = np.array(values, dtype=float)
-        except ValueError:
-            cols[name] = np.array(values)
-    return meta, cols
+    _, cols = read_sweep_csv(csv_text)
+    return approach_retract_curves(cols["z_m"], cols["delta_f_detrended_hz"], cols["branch"] == RETRACT, n_bins)
 
 
 # --- the model ------------------------------------------------------------------------------------

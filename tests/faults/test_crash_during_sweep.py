@@ -14,8 +14,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from afm.plans.sweep import read_sweep_csv
 from afm.service.live import BLOCK_SAMPLES
+from afm_shared.sweep_csv import read_sweep_csv
 from tests.targets.conftest import service, wait_for
 
 pytestmark = pytest.mark.slow

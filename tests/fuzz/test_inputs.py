@@ -18,9 +18,9 @@ from afm.design import default_design_path, load_preset, parse_design, parse_spe
 from afm.errors import AFMError
 from afm.model import default_actuator_path, parse_actuator
 from afm.plans import load_plan, parse_plan
-from afm.plans.sweep import read_sweep_csv
 from afm.simulation.config import default_sim_path, parse_sim_config
 from afm_shared.schemas import SweepRequest
+from afm_shared.sweep_csv import SweepCSVError, read_sweep_csv
 
 FUZZ = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -143,7 +143,7 @@ def test_uploaded_sweep_csv(text):
     for candidate in (text, header + text):
         try:
             _, cols = read_sweep_csv(candidate)
-        except AFMError as exc:
+        except SweepCSVError as exc:
             assert str(exc)
             continue
         assert set(cols) >= {"time_s", "branch", "cycle"}

@@ -17,10 +17,10 @@ import httpx
 import pytest
 from websockets.sync.client import connect
 
-from afm.plans.sweep import read_sweep_csv
 from afm.service.live import EventHub, Writer
 from afm.service.retract import write_audit
 from afm.store import Store
+from afm_shared.sweep_csv import read_sweep_csv
 from afm_ui.backend_client import parse_message
 from afm_ui.state import notification_for
 from tests.aio import run_in_own_loop

@@ -41,11 +41,12 @@ from afm.design import load_preset, load_spec, preset_names
 from afm.design.build import spec_actuator
 from afm.errors import ModelFileError
 from afm.model.actuator import actuator_names, default_actuator_path, parse_actuator
-from afm.plans.sweep import detrend, read_sweep_csv, write_sweep_csv
+from afm.plans.sweep import detrend
 from afm.simulation.probe import load_probe
 from afm.store import Store
 from afm_shared.schemas import SWEEP_CSV_COLUMNS, ActuatorName, PresetName
 from afm_shared.schemas.design_spec import MAX_ANALYSIS_STEPS, MAX_MAXITER, MAX_POPSIZE
+from afm_shared.sweep_csv import read_sweep_csv, write_sweep_csv
 from tests.service.conftest import clean_env, serve_cli, serve_in_thread, small_spec, spawned_workers, wait_job
 
 pytestmark = [pytest.mark.xdist_group("work-limits"), pytest.mark.slow]

@@ -18,8 +18,8 @@ import httpx
 import pytest
 import websockets
 
-from afm.plans.sweep import read_sweep_csv
 from afm_shared.schemas import SweepRequest
+from afm_shared.sweep_csv import read_sweep_csv
 from tests.aio import run_in_own_loop
 from tests.service.conftest import SIM_SPEED, serve_cli, wait_loop
 

@@ -25,11 +25,11 @@ from afm.plans.sweep import (
     TOP_MARGIN_M,
     branches,
     hysteresis,
-    read_sweep_csv,
     sweep_center,
     sweep_plan,
 )
 from afm_shared.schemas import SweepRequest
+from afm_shared.sweep_csv import read_sweep_csv
 from tests.parallel import map_runs
 
 # its tests share expensive runs (module fixtures, `shared`): one worker runs them in turn, the other

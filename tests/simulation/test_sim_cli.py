@@ -14,8 +14,8 @@ from afm.cli import main
 from afm.design import default_design_path
 from afm.plans import load_plan
 from afm.plans.runs import RUN_COLUMNS
-from afm.plans.sweep import read_sweep_csv
 from afm_shared.schemas import SweepRequest
+from afm_shared.sweep_csv import read_sweep_csv
 
 
 def afm(*args, cwd=None):

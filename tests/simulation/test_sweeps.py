@@ -11,18 +11,10 @@ from pydantic import ValidationError
 from afm.errors import RunIncomplete
 from afm.plans import PlanError
 from afm.plans.runs import land_and_sweep
-from afm.plans.sweep import (
-    APPROACH,
-    RETRACT,
-    branches,
-    loop_area,
-    read_sweep_csv,
-    sweep_center,
-    sweep_columns,
-    write_sweep_csv,
-)
+from afm.plans.sweep import branches, loop_area, sweep_center, sweep_columns
 from afm.simulation.config import CoarseCfg
 from afm_shared.schemas import SWEEP_CSV_COLUMNS, SweepRequest
+from afm_shared.sweep_csv import APPROACH, RETRACT, SweepCSVError, read_sweep_csv, write_sweep_csv
 
 # its tests share expensive runs (module fixtures, `shared`): one worker runs them in turn, the other
 # runs other tests meanwhile instead of waiting on the lock of a result being computed
@@ -152,7 +144,7 @@ def test_the_sweep_csv_round_trips(sweeps):
     ],
 )
 def test_a_malformed_sweep_csv_is_refused(text, message):
-    with pytest.raises(PlanError, match=message):
+    with pytest.raises(SweepCSVError, match=message):
         read_sweep_csv(text)
 
 

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 from websockets.sync.client import connect
 
-from afm.plans.sweep import read_sweep_csv
+from afm_shared.sweep_csv import read_sweep_csv
 from tests.hidden_stage import HIDDEN_GAIN, hidden_actuator
 
 from .conftest import RawClient, emulator, emulator_and_service, free_port, service, wait_for

@@ -7,6 +7,7 @@ import pytest
 
 from afm_shared.schemas import EventMsg, LoopState, SafetyLimits, StateMsg, TelemetryFrame, TelemetryHello
 from afm_shared.schemas.loop import FLAG_RECORDING
+from afm_shared.sweep_csv import APPROACH, RETRACT, SWEEP_CSV_COLUMNS, SweepCSVError, write_sweep_csv
 from afm_ui.state import (
     COLUMNS,
     DF,
@@ -18,7 +19,7 @@ from afm_ui.state import (
     envelope,
     force_region,
     notification_for,
-    parse_sweep_csv,
+    recorded_curves,
     retract_branch,
 )
 
@@ -135,15 +136,25 @@ def test_retract_branch_labels_a_falling_reference():
     assert not branch[:45].any() and branch[55:].all()
 
 
-def test_parse_sweep_csv_reads_metadata_and_columns():
-    text = (
-        "# afm approach/retract curve\n# sweep_id: sw-1\n# omega_rad_s: 5.0\n"
-        "time_s,z_m,delta_f_hz,branch\n0.0,1e-7,-0.1,approach\n0.1,2e-7,-0.2,retract\n"
-    )
-    meta, cols = parse_sweep_csv(text)
-    assert meta["sweep_id"] == "sw-1" and meta["omega_rad_s"] == "5.0"
-    assert cols["z_m"].tolist() == [1e-7, 2e-7]
-    assert cols["branch"].tolist() == ["approach", "retract"]
+def test_a_recorded_sweep_csv_is_drawn_as_its_two_branches_on_the_detrended_delta_f():
+    # what the service streams for a sweep: a falling retract branch 0.1 Hz below the approach, and a drift that
+    # the raw column carries and the detrended one does not
+    n = 400
+    z = np.concatenate([np.linspace(0, 1e-7, n // 2), np.linspace(1e-7, 0, n // 2)])
+    branch = np.where(np.arange(n) < n // 2, APPROACH, RETRACT)
+    detrended = -z / 1e-7 - 0.1 * (branch == RETRACT)
+    cols = {c: np.zeros(n) for c in SWEEP_CSV_COLUMNS}
+    cols.update(z_m=z, z_ref_m=z, delta_f_detrended_hz=detrended, delta_f_hz=detrended + 5.0, branch=branch)
+    x, approach, retract = recorded_curves(write_sweep_csv(cols, {"sweep_id": "sw-1"}), n_bins=10)
+    assert x[0] == pytest.approx(5.0) and x[-1] == pytest.approx(95.0)  # bin centres, nm
+    assert np.all(np.isfinite(approach)) and np.all(np.isfinite(retract))
+    assert np.allclose(approach - retract, 0.1, atol=1e-6)  # the detrended column, not the drifting raw one
+    assert approach.max() < 0.0
+
+
+def test_a_text_that_is_not_a_sweep_csv_is_refused_with_what_it_lacks():
+    with pytest.raises(SweepCSVError, match="expected the header"):
+        recorded_curves("time_s,z_m,delta_f_hz,branch\n0.0,1e-7,-0.1,approach\n")
 
 
 def test_the_model_follows_hello_frames_state_and_events():

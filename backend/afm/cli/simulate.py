@@ -16,7 +16,7 @@ detection time, min true gap, margin and switch jump) and, with
 :func:`afm.plans.runs.run_seed` of the settings' seed and i (a
 single nominal run uses the settings' seed).
 ``afm sweep`` writes the approach/retract CSV of
-:func:`afm.plans.sweep.write_sweep_csv`.
+:func:`afm_shared.sweep_csv.write_sweep_csv`.
 
 Exit status: 0 every run completed; 1 a run ran but failed (diverged, or ended
 in a safety fault such as the crash limit; a landing or sweep that did not

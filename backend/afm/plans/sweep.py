@@ -30,7 +30,6 @@ abort rules hold whatever the plan.
 from __future__ import annotations
 
 import datetime as _dt
-import io
 import math
 import typing
 from dataclasses import dataclass
@@ -40,14 +39,13 @@ import numpy as np
 from afm.errors import RunIncomplete
 from afm.plans.plan import Condition as Cond
 from afm.plans.plan import ExitRule, Phase, Plan, PlanError, Reference
-from afm_shared.schemas import SWEEP_CSV_COLUMNS, SweepRequest
+from afm_shared.schemas import SweepRequest
+from afm_shared.sweep_csv import APPROACH, RETRACT, write_sweep_csv
 
-APPROACH, RETRACT = 0, 1
 #: the top of a default sweep is this far below the landing's contact-threshold reading: half the 5 nm encoder
 #: step of the shipped stage, since the reading is quantised and may be up to half a step past the true -0.4 Hz
 #: point, which is itself only 3 nm from touching (probe notes). Measured: the curve still reaches -0.42..-0.47 Hz
 TOP_MARGIN_M = 2.5e-9
-BRANCH_NAMES = ("approach", "retract")
 
 
 def sweep_center(
@@ -315,7 +313,7 @@ def loop_area(z: np.ndarray, df: np.ndarray, branch: np.ndarray, n_bins: int = 6
 
 
 def sweep_columns(t, z_ref, z, df, u, omega_rad_s: float, detrend_on: bool = True) -> dict[str, np.ndarray]:
-    """The columns of SWEEP_CSV_COLUMNS from recorded signals."""
+    """The columns of the sweep CSV (:data:`afm_shared.sweep_csv.SWEEP_CSV_COLUMNS`) from recorded signals."""
     br = branches(t, z_ref)
     det = detrend(t, z, df)[0] if detrend_on else df.copy()
     return {
@@ -328,65 +326,6 @@ def sweep_columns(t, z_ref, z, df, u, omega_rad_s: float, detrend_on: bool = Tru
         "branch": br,
         "cycle": cycles(t, omega_rad_s),
     }
-
-
-def write_sweep_csv(columns: dict[str, np.ndarray], metadata: dict[str, object]) -> str:
-    """The approach/retract CSV: ``# key: value`` metadata lines, then a header and the rows (SI units)."""
-    return sweep_csv_head(metadata) + sweep_csv_rows(columns)
-
-
-def sweep_csv_head(metadata: dict[str, object]) -> str:
-    """The CSV's metadata lines and column header (:func:`write_sweep_csv` without its rows)."""
-    out = io.StringIO()
-    out.write("# afm approach/retract curve (format afm-sweep-csv/1)\n")
-    out.write(
-        "# units: time_s s; z_ref_m m; z_m m; delta_f_hz Hz; delta_f_detrended_hz Hz; u_v V; "
-        "branch approach|retract; cycle index\n"
-    )
-    for k, v in metadata.items():
-        out.write(f"# {k}: {v}\n")
-    out.write(",".join(SWEEP_CSV_COLUMNS) + "\n")
-    return out.getvalue()
-
-
-def sweep_csv_rows(columns: dict[str, np.ndarray]) -> str:
-    """The CSV lines of these samples: a record streams as the rows of its blocks one after the other."""
-    out = io.StringIO()
-    br = np.asarray(columns["branch"], dtype=int)
-    cyc = np.asarray(columns["cycle"], dtype=int)
-    num = np.column_stack([columns[c] for c in SWEEP_CSV_COLUMNS[:6]])
-    for i in range(num.shape[0]):
-        r = num[i]
-        out.write(f"{r[0]:.6f},{r[1]:.6e},{r[2]:.6e},{r[3]:.6f},{r[4]:.6f},{r[5]:.4f},{BRANCH_NAMES[br[i]]},{cyc[i]}\n")
-    return out.getvalue()
-
-
-def read_sweep_csv(text: str) -> tuple[dict[str, str], dict[str, np.ndarray]]:
-    """Parse a sweep CSV back (metadata, columns); raises PlanError when malformed."""
-    meta: dict[str, str] = {}
-    lines = text.splitlines()
-    body = [ln for ln in lines if ln and not ln.startswith("#")]
-    for ln in lines:
-        if ln.startswith("# ") and ": " in ln:
-            k, v = ln[2:].split(": ", 1)
-            meta[k] = v
-    if not body or body[0].split(",") != list(SWEEP_CSV_COLUMNS):
-        raise PlanError(f"not a sweep CSV: expected the header {','.join(SWEEP_CSV_COLUMNS)}")
-    rows = [ln.split(",") for ln in body[1:]]
-    if any(len(r) != len(SWEEP_CSV_COLUMNS) for r in rows):
-        raise PlanError("sweep CSV has rows with the wrong number of columns")
-    cols: dict[str, np.ndarray] = {}
-    try:
-        for j, name in enumerate(SWEEP_CSV_COLUMNS):
-            if name == "branch":
-                cols[name] = np.array([BRANCH_NAMES.index(r[j]) for r in rows], dtype=int)
-            elif name == "cycle":
-                cols[name] = np.array([int(r[j]) for r in rows], dtype=int)
-            else:
-                cols[name] = np.array([float(r[j]) for r in rows])
-    except ValueError as exc:
-        raise PlanError(f"sweep CSV has a bad value: {exc}") from None
-    return meta, cols
 
 
 # --- hysteresis in sigmas of noise (Fig. 19) -----------------------------------------------------------

@@ -35,6 +35,7 @@ from afm.plans.sweep import loop_area, piecewise_slopes
 from afm.store import Store
 from afm.store.db import StoreError, to_json
 from afm_shared.schemas import SWEEP_RECORDED_COLUMNS
+from afm_shared.sweep_csv import APPROACH
 
 log = logging.getLogger("afm.service")
 
@@ -385,7 +386,7 @@ class SweepRecorder:
         summary = dict(summary)
         try:
             cols = self.store.sweeps.read_columns(self.sweep_id)
-            approach = cols["branch"] == 0
+            approach = cols["branch"] == APPROACH
             summary["max_slope_hz_per_m"] = piecewise_slopes(
                 cols["z_m"][approach], cols["delta_f_hz"][approach]
             ).max_slope_hz_per_m

@@ -21,7 +21,7 @@ from pydantic import ValidationError
 from afm_shared.schemas import SweepRequest, SweepSummary
 
 from .. import display as d
-from ..state import CONTACT_HZ, approach_retract_curves, parse_sweep_csv
+from ..state import CONTACT_HZ, recorded_curves
 from ..tab import Tab
 
 _EMPTY = np.zeros(2)
@@ -255,11 +255,7 @@ class SweepsPanel:
         if sweep_id is None:
             return
         text = (await self._tab.backend.sweep_csv(sweep_id)).decode()
-        _, cols = await asyncio.to_thread(parse_sweep_csv, text)
-        if "z_m" not in cols:
-            return
-        z, df = cols["z_m"], cols.get("delta_f_detrended_hz", cols["delta_f_hz"])
-        x, a, r = approach_retract_curves(z, df, cols["branch"] == "retract")
+        x, a, r = await asyncio.to_thread(recorded_curves, text)
         if x.size >= 2:
             self._curve.show(x, a, r)
         self._showing_recorded = sweep_id

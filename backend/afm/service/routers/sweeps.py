@@ -12,7 +12,7 @@ from fastapi import HTTPException, Path, Request, Response
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import StreamingResponse
 
-from afm.plans.sweep import drift_line, remove_drift, sweep_csv_head, sweep_csv_rows
+from afm.plans.sweep import drift_line, remove_drift
 from afm.service.deps import OperatorDep, SettingsDep, StoreDep, TargetDep
 from afm.service.live import SweepRecorder
 from afm.service.methods import link_to
@@ -20,6 +20,7 @@ from afm.service.routers import CONTROL_ERRORS, NOT_FOUND, api_router
 from afm.service.settings import Settings
 from afm.targets.target import CommandRefused
 from afm_shared.schemas import SweepCreated, SweepRequest, SweepSummary
+from afm_shared.sweep_csv import sweep_csv_head, sweep_csv_rows
 
 router = api_router(prefix="/api/sweeps", tags=["sweeps"])
 

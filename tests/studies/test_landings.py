@@ -14,7 +14,7 @@ def test_the_study_says_where_each_landing_detected_and_how_close_it_came(capsys
     out = main(["--n", "4", "--seed", "0"])
     assert '"margin"' in capsys.readouterr().out  # printed, as the docs quote it
     d, m = out["detection"], out["margin"]
-    assert out["landed"] == 4 and d["detected"] == 4
+    assert out["final_states"] == {"landed": 4} and d["detected"] == 4
     # detected on the attractive tail, closer than where its noise used to trigger (367 nm at the worst)
     assert 40e-9 < d["min_m"] <= d["median_m"] <= d["p99_m"] <= d["max_m"] < 200e-9, d
     assert m["touched"] == 0 and 0 < m["min_m"] <= m["p1_m"] <= m["median_m"] < 15e-9, m

@@ -115,8 +115,7 @@ def false_trips(landings: Sequence[dict], levels_hz: Sequence[float], guard_hz: 
     room = est - guard_hz
     return {
         "n": len(landings),
-        "landed": sum(r["state"] == "landed" for r in landings),
-        "final_states": dict(Counter(r["state"] for r in landings)),  # Protocol II ends "done", not "landed"
+        "final_states": dict(Counter(r["state"] for r in landings)),  # Protocol III ends "landed", Protocol II "done"
         "guard_hz": guard_hz,
         "estimate_noise_hz": noise_hz,
         "deepest_estimate_hz": {"min": float(est.min()), "median": float(np.median(est)), "max": float(est.max())},

@@ -10,6 +10,7 @@ import subprocess
 import sys
 
 import control
+import numba
 import numpy as np
 from common import timed, write
 
@@ -18,6 +19,7 @@ from afm.design import controller_from_doc, load_design, model_from_doc, models_
 from afm.model.controller import closed_loop
 from afm.plans import load_plan
 from afm.plans.runs import run_plan
+from afm.simulation import kernel as kn
 from afm.simulation.config import load_sim_config
 from afm.simulation.engine import Simulator
 
@@ -59,6 +61,54 @@ def state_update_macs(sim: Simulator) -> int:
     for d in sim.discrete:
         macs += d.order * (d.order + 3) + (d.order + 1) * (d.order + 4) + d.order + 2  # on, off, output
     return macs
+
+
+@numba.njit(nogil=True)
+def _core_loop(n, Phi, Gam, Cm, gain, Phi_on, Gam_on, Cc, dcy, dcr, r, x, xc):  # pragma: no cover - compiled
+    """The loop's linear core alone, written as the kernel writes it: the online controller's output from its
+    state and the reading, its observer update, the plant's update, the reading of the next sample."""
+    n_p, n_c = x.size, xc.size
+    xn, xcn = np.empty(n_p), np.empty(n_c)
+    y = 0.0
+    for _ in range(n):
+        u = dcy * y + dcr * r
+        for i in range(n_c):
+            u += Cc[i] * xc[i]
+        for i in range(n_c):
+            acc = Gam_on[i, 0] * y + Gam_on[i, 1] * r + Gam_on[i, 2] * u
+            for m in range(n_c):
+                acc += Phi_on[i, m] * xc[m]
+            xcn[i] = acc
+        for i in range(n_c):
+            xc[i] = xcn[i]
+        zd = gain * u
+        for i in range(n_p):
+            acc = Gam[i] * zd
+            for m in range(n_p):
+                acc += Phi[i, m] * x[m]
+            xn[i] = acc
+        y = 0.0
+        for i in range(n_p):
+            x[i] = xn[i]
+            y += Cm[i] * x[i]
+    return y
+
+
+def floors(sim: Simulator, n: int, repeat: int) -> dict[str, float]:
+    """Seconds per sample of what no rewrite of the kernel's logic takes away (the fastest of ``repeat``).
+
+    ``noise``: the engine's draw of the sample's two normal deviates (numpy's generator; the seeded stream
+    is part of the results). ``linear_core``: the online controller and the plant closing the loop through
+    the reading, alone (:func:`_core_loop`, the simulator's own matrices): every sample's state depends on the
+    last one's, so this chain's latency, not the count of multiply-adds, bounds a sample.
+    """
+    rng = np.random.default_rng(0)
+    noise = timed(lambda: rng.standard_normal((n, 2)), repeat=repeat)["min_s"] / n
+    d, p = sim.discrete[1], sim.plant
+    args = (p.Phi, p.Gam, p.Cm, float(sim.fs[kn.GAIN]), d.Phi_on, d.Gam_on, d.Cc, float(d.Dcy), float(d.Dcr), 1e-7)
+    _core_loop(10, *args, np.zeros(p.Phi.shape[0]), np.zeros(d.order))  # compile
+    core = timed(lambda: _core_loop(n, *args, np.zeros(p.Phi.shape[0]), np.zeros(d.order)), repeat=repeat)
+    return {"noise": noise, "linear_core": core["min_s"] / n}
 
 
 #: the simulation settings' effects, switched off one at a time by :func:`per_effect`
@@ -122,6 +172,7 @@ def main(quick: bool = False) -> dict:
         "lower_bound_per_sample_s": macs / rate,
         "ratio_to_lower_bound": per_sample / (macs / rate),
         "per_sample_s_by_effect": per_effect(design, cfg, repeat=3 if quick else 7),
+        "per_sample_s_floors": floors(sim, 50_000, repeat=3 if quick else 7),
     }
     write("simulation", res)
     return res

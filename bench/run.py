@@ -59,6 +59,15 @@ def main() -> None:
     )
     by_effect = ", ".join(f"{k} {v * 1e9:.0f}" for k, v in m["per_sample_s_by_effect"].items())
     say(f"- ns per sample by effect (each one off in turn): {by_effect}")
+    fl, bound = m["per_sample_s_floors"], m["lower_bound_per_sample_s"]
+    floor = (fl["noise"] + fl["linear_core"]) / bound
+    say(
+        f"- what bounds a sample instead: the engine's two normal deviates {fl['noise'] * 1e9:.0f} ns; the online "
+        f"controller and the plant closing the loop alone, in the kernel's code {fl['linear_core'] * 1e9:.0f} ns; "
+        f"together {floor:.1f}x the arithmetic bound before the offline controller, the PLL, the estimator, the "
+        "hysteresis and the supervision (each sample's state depends on the last one's: the chain's latency "
+        "bounds a sample, not its multiply-adds)"
+    )
     idf = bench_identification.main(quick)
     say(
         f"- identification, the default experiment set (the 'identification' plan): "

@@ -323,6 +323,10 @@ class Backoff:
         return base * (0.8 + 0.4 * self._rng())  # jitter: tabs of several UIs do not reconnect in step
 
 
+#: the longest a stopping UI waits for the backend to close the telemetry stream (s)
+CLOSE_TIMEOUT_S = 1.0
+
+
 async def stream_telemetry(
     url: str, rate_hz: float, sink: TelemetrySink, *, backoff: Backoff | None = None, stale_s: float = 2.0
 ) -> None:
@@ -340,8 +344,13 @@ async def stream_telemetry(
     while True:
         reason = "the backend closed the telemetry stream"
         try:
-            # no per-message deflate: it costs 2-4x the CPU for this data (VISER-NOTES)
-            async with connect(full_url, compression=None, max_size=2**24, open_timeout=5, ping_interval=None) as ws:
+            # no per-message deflate: it costs 2-4x the CPU for this data (VISER-NOTES). A closing UI waits at most
+            # CLOSE_TIMEOUT_S for the backend's side of the close (websockets' default, 10 s, kept a UI told to stop
+            # running for 10 s whenever the backend was busy: seen when its launcher was killed)
+            async with connect(
+                full_url, compression=None, max_size=2**24, open_timeout=5, close_timeout=CLOSE_TIMEOUT_S,
+                ping_interval=None,
+            ) as ws:  # fmt: skip
                 backoff.reset()
                 while True:
                     try:

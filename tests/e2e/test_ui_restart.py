@@ -94,7 +94,9 @@ def test_a_killed_ui_launcher_takes_its_ui_process_along(safe_stack: Stack):
     try:
         launcher.proc.kill()
         launcher.proc.wait(10)
-        deadline = time.monotonic() + 10
+        # it ends within about a second (its telemetry stream's close waits 1 s at most for the backend); the window
+        # is wide for a loaded machine: the point is that the orphan stops serving, not how fast
+        deadline = time.monotonic() + 30
         while alive(child) and time.monotonic() < deadline:
             time.sleep(0.1)
         assert not alive(child), f"the UI process {child} still serves {url} after its launcher was killed"

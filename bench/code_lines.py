@@ -39,11 +39,18 @@ def code_lines(src: str) -> int:
 
 
 def files(rev: str, path: str) -> list[str]:
-    out = subprocess.run(["git", "ls-tree", "-r", "--name-only", rev, path], capture_output=True, text=True, check=True)
-    return [f for f in out.stdout.split() if f.endswith(".py")]
+    out = subprocess.run(["git", "ls-tree", "-r", "--name-only", rev, path], capture_output=True, text=True)
+    if out.returncode != 0:
+        raise SystemExit(f"code_lines: {rev} is not a revision of this repository ({out.stderr.strip()})")
+    found = [f for f in out.stdout.split() if f.endswith(".py")]
+    if not found:
+        raise SystemExit(f"code_lines: no Python file under {path} at {rev}")
+    return found
 
 
 def main() -> None:
+    if len(sys.argv) < 3:
+        raise SystemExit("usage: python bench/code_lines.py REV PATH [PATH ...]")
     rev, paths = sys.argv[1], sys.argv[2:]
     for path in paths:
         raw = code = 0

@@ -19,8 +19,9 @@ services:
       context: .  # the backend installs shared/ too: the context is the repository
       dockerfile: backend/Dockerfile
     image: afm-backend:0.1.0
-    # the Dockerfile's command: afm serve --host 0.0.0.0 --port 8000 --data /data
-    # (with AFM_OPERATOR_TOKEN read from the secret below)
+    # the Dockerfile's command: afm serve --host 0.0.0.0 --port 8000 --data /data --loop-process
+    # (with AFM_OPERATOR_TOKEN read from the secret below; the simulated instrument in a process of its own,
+    # out of reach of the viewers and the design jobs; for a board: --target tcp://HOST:PORT instead of it)
     environment:
       AFM_ALLOWED_HOSTS: backend  # the UI container reaches it by its service name (the Host allow-list)
     secrets:

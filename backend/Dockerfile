@@ -34,4 +34,8 @@ EXPOSE 8000
 # service reads AFM_OPERATOR_TOKEN); otherwise the service creates
 # /data/operator-token itself. Listening on every interface of the container
 # is what a container needs; docker-compose.yml publishes the port locally.
-CMD ["sh", "-c", "if [ -r /run/secrets/operator_token ]; then AFM_OPERATOR_TOKEN=\"$(cat /run/secrets/operator_token)\"; export AFM_OPERATOR_TOKEN; fi; exec afm serve --host 0.0.0.0 --port 8000 --data /data"]
+# The simulated instrument runs in a process of its own (--loop-process):
+# however many browsers watch and whatever the design jobs do, its loop keeps
+# real time (README "The service"). A hardware target (--target tcp://...)
+# replaces it: give the command without --loop-process then.
+CMD ["sh", "-c", "if [ -r /run/secrets/operator_token ]; then AFM_OPERATOR_TOKEN=\"$(cat /run/secrets/operator_token)\"; export AFM_OPERATOR_TOKEN; fi; exec afm serve --host 0.0.0.0 --port 8000 --data /data --loop-process"]

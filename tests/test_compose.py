@@ -86,6 +86,12 @@ def test_the_backend_may_schedule_its_loop_real_time(compose):
     assert "cap_add" not in compose["services"]["frontend"]
 
 
+def test_the_deployed_service_runs_the_simulated_instrument_in_a_process_of_its_own(compose):
+    # many viewers and the design jobs must not delay the loop (issue 14): the deployment runs it as afm dashboard does
+    cmd = " ".join(exec_form(dict(instructions(dockerfile(compose["services"]["backend"])))["CMD"]))
+    assert "afm serve " in cmd and " --loop-process" in cmd and "--target" not in cmd
+
+
 def test_the_data_lives_in_a_named_volume(compose):
     backend = compose["services"]["backend"]
     mounts = [v.split(":") for v in backend["volumes"]]

@@ -51,6 +51,8 @@ def main() -> None:
     say(_row("same with python-control input_output_response", peer))
     say("")
     say(f"- analysis speed-up vs python-control (same run): {s['analysis_speedup_vs_python_control']:.0f}x")
+    design_ratio = s["paper_preset_end_to_end"]["median_s"] / s["python_control_step_analysis_90_models"]["median_s"]
+    say(f"- the paper preset's design against one python-control 90-model analysis (same run): {design_ratio:.1f}x")
     say(
         f"- simulation: real-time factor {m['real_time_factor']:.0f}x; speed-up vs python-control "
         f"{m['speedup_vs_python_control']:.0f}x; {m['per_sample_s'] * 1e9:.0f} ns per sample, "

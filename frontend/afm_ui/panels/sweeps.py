@@ -19,6 +19,7 @@ import viser.uplot as up
 from pydantic import ValidationError
 
 from afm_shared.schemas import SweepRequest, SweepSummary
+from afm_shared.sweep_csv import SweepCSVError
 
 from .. import display as d
 from ..state import CONTACT_HZ, recorded_curves
@@ -254,8 +255,12 @@ class SweepsPanel:
         sweep_id = sweep_id or self._selected()
         if sweep_id is None:
             return
-        text = (await self._tab.backend.sweep_csv(sweep_id)).decode()
-        x, a, r = await asyncio.to_thread(recorded_curves, text)
+        text = (await self._tab.backend.sweep_csv(sweep_id)).decode(errors="replace")
+        try:
+            x, a, r = await asyncio.to_thread(recorded_curves, text)
+        except SweepCSVError as exc:  # a backend of another version, a proxy's error page: say what came
+            self._tab.error(f"Show curve: the backend's CSV of {sweep_id} cannot be drawn: {exc}")
+            return
         if x.size >= 2:
             self._curve.show(x, a, r)
         self._showing_recorded = sweep_id

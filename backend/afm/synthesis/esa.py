@@ -64,6 +64,18 @@ def _block_diag(blocks: Sequence[np.ndarray]) -> np.ndarray:
     return out
 
 
+def _solve_shifted(shifts: np.ndarray, M: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row ``k``: the solution of ``(shifts[k] I - M) x = b``, every system solved by one stacked call.
+
+    Raises ``np.linalg.LinAlgError`` when one of them is singular (the caller says which).
+    """
+    n = M.shape[0]
+    stack = shifts[:, None, None] * np.eye(n) - M
+    rhs = np.empty((shifts.size, n, 1), dtype=complex)
+    rhs[:, :, 0] = b
+    return np.linalg.solve(stack, rhs)[..., 0]
+
+
 @dataclass(frozen=True)
 class ObserverBlock:
     """Modal observers designed on one model (paper eqs. 6-8, 17).
@@ -118,11 +130,10 @@ def modal_observer(model: PlantModel, poles: Sequence[complex]) -> ObserverBlock
             raise SpecError(f"observer pole {p.real:g}{p.imag:+g}j equals a plant pole of {model.label()}")
     n = model.n_states
     Us, Ls, Ts = [], [], []
-    eye = np.eye(n)
-    At = model.A.T
-    c = model.C[0].astype(complex)
-    for p in ps:
-        u = np.linalg.solve(p * eye - At, c)
+    # one stacked solve for every pole: LAPACK solves each system as alone (the same numbers), without
+    # numpy's per-call overhead (a design's search builds some 11 000 observer blocks)
+    rows = _solve_shifted(np.array(ps), model.A.T, model.C[0]) if ps else np.zeros((0, n), complex)
+    for p, u in zip(ps, rows, strict=True):
         if p.imag == 0:
             Us.append(u.real[None, :])
             Ls.append(np.array([[p.real]]))
@@ -205,17 +216,47 @@ def constraint_vector(model: PlantModel, lam: complex, bank: ObserverBank) -> np
     ``w = [C nu; gamma; xi]`` with ``gamma = (lam I - Lo)^-1 (G - To C nu)``
     (eq. 14 with the controller's own fixed G, ESA-NOTES section 3).
     """
-    nu, xi = admissible_vector(model, complex(lam))
-    lam = complex(lam)
-    y = model.C[0] @ nu
+    return constraint_vectors(model, [lam], bank)[0]
+
+
+def constraint_vectors(model: PlantModel, poles: Sequence[complex], bank: ObserverBank) -> list[np.ndarray]:
+    """:func:`constraint_vector` of every pole of one assignment, each kind of system solved in one stacked call.
+
+    The same numbers as one call per pole (LAPACK solves each system of the stack as alone) without numpy's
+    per-call overhead: a design's search asks for some 28 000 columns.
+
+    Raises
+    ------
+    SpecError
+        A pole outside the open left half plane, or equal to a plant or an observer pole (named).
+    """
+    lams = [complex(p) for p in poles]
+    if not lams:
+        return []
+    for lam in lams:
+        _as_pole(lam)  # validates: finite, open left half plane
+    shifts = np.array(lams)
+    try:
+        nus = _solve_shifted(shifts, model.A, model.B[:, 0])  # eq. 4 on the plant with its integrator
+    except np.linalg.LinAlgError:
+        for lam in lams:  # which pole: the one whose system alone is singular
+            admissible_vector(model, lam)
+        raise
+    c = model.C[0]
+    ys = [c @ nu for nu in nus]
     no = bank.n_states
     if no:
-        if _near_any(lam, bank.poles()):
-            raise SpecError(f"assigned pole {lam.real:g}{lam.imag:+g}j equals an observer pole")
-        gamma = np.linalg.solve(lam * np.eye(no) - bank.Lo, bank.G[:, 0] - bank.To[:, 0] * y)
+        observer_poles = bank.poles()
+        for lam in lams:
+            if _near_any(lam, observer_poles):
+                raise SpecError(f"assigned pole {lam.real:g}{lam.imag:+g}j equals an observer pole")
+        g, to = bank.G[:, 0], bank.To[:, 0]
+        rhs = np.array([g - to * y for y in ys])
+        stack = shifts[:, None, None] * np.eye(no) - bank.Lo
+        gammas = np.linalg.solve(stack, rhs[..., None])[..., 0]
     else:
-        gamma = np.zeros(0, dtype=complex)
-    return np.concatenate([[y], gamma, [xi]])
+        gammas = np.zeros((len(lams), 0), dtype=complex)
+    return [np.concatenate([[y], gamma, [-y / lam]]) for y, gamma, lam in zip(ys, gammas, lams, strict=True)]
 
 
 @dataclass(frozen=True)
@@ -274,9 +315,8 @@ def solve_gains(
     rhs: list[float] = []
     sources: list[tuple[complex, PlantModel, str]] = []  # what each column is, put in words when one is dropped
     for a in assignments:
-        for p in a.poles:
+        for p, w in zip(a.poles, constraint_vectors(a.model, a.poles, bank), strict=True):
             p = complex(p)
-            w = constraint_vector(a.model, p, bank)
             if p.imag != 0:
                 cols += [w.real, w.imag]
                 rhs += [1.0, 0.0]

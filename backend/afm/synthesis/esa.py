@@ -65,7 +65,7 @@ def _block_diag(blocks: Sequence[np.ndarray]) -> np.ndarray:
 
 
 def _solve_shifted(shifts: np.ndarray, M: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row ``k``: the solution of ``(shifts[k] I - M) x = b``, every system solved by one stacked call.
+    """Row ``k``: the solution of ``(shifts[k] I - M) x = b`` (or ``b[k]``), every system in one stacked call.
 
     Raises ``np.linalg.LinAlgError`` when one of them is singular (the caller says which).
     """
@@ -251,9 +251,7 @@ def constraint_vectors(model: PlantModel, poles: Sequence[complex], bank: Observ
             if _near_any(lam, observer_poles):
                 raise SpecError(f"assigned pole {lam.real:g}{lam.imag:+g}j equals an observer pole")
         g, to = bank.G[:, 0], bank.To[:, 0]
-        rhs = np.array([g - to * y for y in ys])
-        stack = shifts[:, None, None] * np.eye(no) - bank.Lo
-        gammas = np.linalg.solve(stack, rhs[..., None])[..., 0]
+        gammas = _solve_shifted(shifts, bank.Lo, np.array([g - to * y for y in ys]))
     else:
         gammas = np.zeros((len(lams), 0), dtype=complex)
     return [np.concatenate([[y], gamma, [-y / lam]]) for y, gamma, lam in zip(ys, gammas, lams, strict=True)]

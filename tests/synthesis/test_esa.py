@@ -8,6 +8,8 @@ from afm.model.controller import closed_loop
 from afm.synthesis.esa import (
     Assignment,
     ObserverBank,
+    constraint_vector,
+    constraint_vectors,
     esa_controller,
     modal_observer,
     solve_gains,
@@ -84,6 +86,20 @@ def test_observer_pole_equal_to_a_plant_pole_is_refused(nominal):
     pade_pole = -2 / nominal.delay_s
     with pytest.raises(SpecError, match="equals a plant pole"):
         modal_observer(nominal, [pade_pole])
+
+
+def test_the_columns_of_an_assignment_solved_together_are_those_solved_one_at_a_time(nominal):
+    bank = ObserverBank.of([modal_observer(nominal, [-700.0, complex(-3000, 4000)])])
+    poles = (-20.0, complex(-300, 200), -5000.0)
+    together = constraint_vectors(nominal, poles, bank)
+    for p, w in zip(poles, together, strict=True):
+        assert np.array_equal(w, constraint_vector(nominal, p, bank))  # the same numbers, not merely close
+
+
+def test_assigned_pole_equal_to_a_plant_pole_is_refused_naming_it(nominal):
+    pade_pole = -2 / nominal.delay_s  # exactly a pole of the model: its shifted system is singular
+    with pytest.raises(SpecError, match=r"assigned pole \(-8000\+0j\) equals a plant pole"):
+        esa_controller([Assignment(nominal, (-20.0, pade_pole))], [modal_observer(nominal, [-700.0])])
 
 
 def test_assigned_pole_equal_to_an_observer_pole_is_refused(nominal):

@@ -31,6 +31,11 @@ def _mutated(raw, path, value):
         (("c1", "blocks", 0, "poles"), [-20.0, -20.0, -220.0, -5000.0], "duplicate pole"),
         (("c1", "blocks", 0, "poles"), [-20.0, "NaN", -220.0, -5000.0], "finite"),
         (("c1", "blocks", 0, "poles"), [{"re": 5.0, "im": 2.0}, -300.0], "open left half plane"),
+        # near the float range: refused by name (their moduli overflowed: a 500 from the service, found by the fuzz)
+        (("c1", "blocks", 0, "poles"), [-20.0, -300.0, -1.7e308, {"re": -1.6e308, "im": 1.7e308}], r"beyond 1e\+09"),
+        (("c1", "blocks", 0, "poles"), [{"re": -1.7e308, "im": 1.7e308}, {"re": -1.6e308, "im": 1.7e308}], "beyond"),
+        (("c1", "blocks", 0, "poles"), [-20.0, -2e9], r"poles\[1\]: pole -2e\+09 is beyond 1e\+09 rad/s"),
+        (("c1", "blocks", 0, "observer_range_rad_s"), [30.0, 1e12], "observer_range_rad_s"),
         (("c1", "blocks", 0, "poles"), [-20.0], "at least 2 are needed"),
         (("c1", "blocks", 0, "poles"), [-1.0 * i for i in range(1, 9)], "above max_order"),
         (("c1", "blocks", 0, "observers"), [-700.0], "needs 2 observer state"),

@@ -35,6 +35,10 @@ MAX_POPSIZE = 50
 MAX_MAXITER = 200
 MAX_ITERATIONS = 10
 MAX_ANALYSIS_STEPS = 20000
+#: the largest pole magnitude a spec may give (rad/s): 300 times the Nyquist frequency of the fastest
+#: implementation rate (500 kHz: 3.1e6 rad/s), so no loop the product runs needs more; beyond the float
+#: range's square root the synthesis's moduli would overflow
+MAX_POLE_RAD_S = 1e9
 
 
 class _Strict(BaseModel):
@@ -51,6 +55,8 @@ class ComplexPole(_Strict):
     def _check(self) -> ComplexPole:
         if not (math.isfinite(self.re) and math.isfinite(self.im)):
             raise ValueError("pole must be finite")
+        if max(abs(self.re), abs(self.im)) > MAX_POLE_RAD_S:
+            raise ValueError(f"pole {self.re:g}{self.im:+g}j is beyond {MAX_POLE_RAD_S:g} rad/s")
         if self.re >= 0:
             raise ValueError(
                 f"pole {self.re}{self.im:+}j is not in the open left half plane "
@@ -65,8 +71,8 @@ class PoleSearch(_Strict):
     """A pole the synthesis searches: real, or a complex pair of bounded damping."""
 
     search: Literal["real", "pair"]
-    min_rad_s: float = Field(gt=0, description="lower bound of the pole magnitude, rad/s")
-    max_rad_s: float = Field(gt=0, description="upper bound of the pole magnitude, rad/s")
+    min_rad_s: float = Field(gt=0, le=MAX_POLE_RAD_S, description="lower bound of the pole magnitude, rad/s")
+    max_rad_s: float = Field(gt=0, le=MAX_POLE_RAD_S, description="upper bound of the pole magnitude, rad/s")
     damping: tuple[float, float] = Field(default=(0.3, 0.95), description="damping-ratio range of a searched pair")
 
     @model_validator(mode="after")
@@ -103,6 +109,8 @@ def _check_fixed_poles(slots: list, what: str) -> list:
         if isinstance(s, (int, float)):
             if not math.isfinite(s):
                 raise ValueError(f"{what}[{i}]: pole must be finite, got {s}")
+            if abs(s) > MAX_POLE_RAD_S:
+                raise ValueError(f"{what}[{i}]: pole {s:g} is beyond {MAX_POLE_RAD_S:g} rad/s")
             if s >= 0:
                 raise ValueError(
                     f"{what}[{i}]: pole {s} is not in the open left half plane "
@@ -113,7 +121,8 @@ def _check_fixed_poles(slots: list, what: str) -> list:
             fixed.append(complex(s.re, s.im))
     for i, a in enumerate(fixed):
         for b in fixed[i + 1 :]:
-            if abs(a - b) <= 1e-9 * max(1.0, abs(a)):
+            # math.hypot, not abs(): the modulus of a finite pole near the float range is inf, not an OverflowError
+            if math.hypot((a - b).real, (a - b).imag) <= 1e-9 * max(1.0, math.hypot(a.real, a.imag)):
                 raise ValueError(f"{what}: duplicate pole {a.real:g}{a.imag:+g}j")
     return slots
 
@@ -168,8 +177,8 @@ class ConstraintBlock(_Strict):
     @classmethod
     def _range(cls, v: tuple[float, float]) -> tuple[float, float]:
         lo, hi = v
-        if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
-            raise ValueError(f"observer_range_rad_s must satisfy 0 < low < high, got {v}")
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi <= MAX_POLE_RAD_S):
+            raise ValueError(f"observer_range_rad_s must satisfy 0 < low < high <= {MAX_POLE_RAD_S:g}, got {v}")
         return v
 
     @property

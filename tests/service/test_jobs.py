@@ -57,7 +57,8 @@ def test_small_design_job_runs_to_done_and_its_design_is_stored(service, api):
 
 def test_a_spec_that_fails_in_the_synthesis_gives_a_failed_job_with_the_reason(api):
     spec = small_spec()
-    spec["c1"]["blocks"][0]["poles"] = [-1e9, -2e9, -3e9, -4e9]  # valid, but no admissible gain solve
+    # valid (within the spec's 1e9 rad/s), but no admissible gain solve
+    spec["c1"]["blocks"][0]["poles"] = [-1e8, -2e8, -3e8, -4e8]
     job_id = api.post("/api/designs", json={"spec": spec}).json()["job_id"]
     job = wait_job(api, job_id)[-1]
     assert job["state"] == "failed" and job["result_id"] is None

@@ -36,8 +36,8 @@ MAX_MAXITER = 200
 MAX_ITERATIONS = 10
 MAX_ANALYSIS_STEPS = 20000
 #: the largest pole magnitude a spec may give (rad/s): 300 times the Nyquist frequency of the fastest
-#: implementation rate (500 kHz: 3.1e6 rad/s), so no loop the product runs needs more; beyond the float
-#: range's square root the synthesis's moduli would overflow
+#: implementation rate (500 kHz: 3.1e6 rad/s), so no loop the product runs needs more; poles near the float
+#: range overflowed the moduli the synthesis takes (an OverflowError, not a refusal naming the pole)
 MAX_POLE_RAD_S = 1e9
 
 

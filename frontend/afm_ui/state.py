@@ -351,7 +351,7 @@ class SweepTrace:
 def recorded_curves(csv_text: str, n_bins: int = 200) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The binned approach/retract curves of a recorded sweep's CSV (``GET /api/sweeps/{id}.csv``).
 
-    Drawn on the detrended Delta-f, as the live curve of a sweep is.
+    Drawn on the detrended Delta-f (the recorded curve's title says so; the live curve shows the raw reading).
 
     Raises
     ------

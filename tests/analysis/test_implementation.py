@@ -3,10 +3,12 @@
 import numpy as np
 import pytest
 
-from afm.analysis.implementation import ImplementedLoops, implemented_loop_radius
+from afm.analysis.implementation import ImplementedLoops, delay_line_samples, implemented_loop_radius
 from afm.design import controller_from_doc, models_from_doc
+from afm.errors import SpecError
 from afm.model import box_corners
 from afm.model.controller import closed_loop
+from afm.model.plant import ModelSet, actuator_model
 from afm.synthesis.esa import Assignment, esa_controller, modal_observer
 
 
@@ -30,6 +32,15 @@ def test_the_check_sees_what_the_pade_model_hides(grid):
     pade = np.linalg.eigvals(closed_loop(nom, ctl).A).real.max()
     radius = implemented_loop_radius(grid.subset([64]), ctl, 2e-5)[0]
     assert pade < 0 and radius > 1.0
+
+
+def test_the_check_refuses_a_delay_line_it_cannot_hold(actuator):
+    # what is left when the spec's pre-check is taken away: the check itself refuses, before allocating anything
+    models = ModelSet.of([actuator_model(actuator, 3000.0, 1.24e-8, tr) for tr in (0.25e-3, 10e-3)])
+    # 0.25 ms at 50 kHz: 12.5 sample times, a line of 13 and the current sample
+    assert ImplementedLoops(models.subset([0]), 2e-5).m_hist == delay_line_samples(0.25e-3, 2e-5) == 14
+    with pytest.raises(SpecError, match=r"a delay of 10 ms at 500000 Hz needs a delay line of 5001 samples"):
+        ImplementedLoops(models, 2e-6)
 
 
 def test_the_check_agrees_with_the_simulated_loop(paper_design, grid):

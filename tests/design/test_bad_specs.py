@@ -6,7 +6,10 @@ import json
 import pytest
 
 from afm.design import load_preset, load_spec, parse_spec, run_design
+from afm.design.build import check_implementation, spec_actuator
 from afm.errors import SpecError
+from afm.model.actuator import default_actuator_path
+from afm_shared.schemas import DesignSpec, ImplementationSpec
 
 
 @pytest.fixture(scope="module")
@@ -45,6 +48,14 @@ def _mutated(raw, path, value):
         (("c1", "specs", "settling_time_max_s"), "slow", "c1.specs.settling_time_max_s"),
         (("c2", "blocks", 0, "poles", 0), {"search": "real", "min_rad_s": 3000, "max_rad_s": 300}, "must be below"),
         (("c2", "nominal", "delay_s"), -1e-4, "c2.nominal.delay_s"),
+        # a model point is bounded as a model file's values are (a block on a 1e300 Hz model designed before)
+        (("c2", "nominal", "delay_s"), 0.25, "c2.nominal.delay_s"),
+        (("c2", "nominal", "static_gain_m_per_v"), 12.4, "c2.nominal.static_gain_m_per_v"),
+        (
+            ("c1", "blocks", 1, "model"),
+            {"fundamental_hz": 1e300, "static_gain_m_per_v": 1e-8, "delay_s": 1e-4},
+            "ModelRef].fundamental_hz: Input should be less than or equal to 1000000",
+        ),
         (("compensators", "poles"), [-5e4, -5e4], "duplicate pole"),
         (("force_pid", "slope_hz_per_m"), 0.0, "non-zero"),
         (("c1", "unknown_field"), 3, "c1.unknown_field"),
@@ -67,6 +78,32 @@ def test_observer_pole_on_an_assigned_pole_is_refused_at_synthesis(paper_raw):
     d = _mutated(paper_raw, ("c1", "blocks", 0, "observers"), [-300.0, -700.0])
     with pytest.raises(SpecError, match="equals an observer pole"):
         run_design(parse_spec(d))
+
+
+def _on_delays(paper_raw, delay_max_s: float, rate_hz: float, margin: float) -> DesignSpec:
+    model = json.loads(default_actuator_path().read_text())
+    model["delay_s"]["max"] = model["nominal"]["delay_s"] = delay_max_s
+    spec = _mutated(paper_raw, ("implementation", "sample_rate_hz"), rate_hz)
+    for name in ("c1", "c2"):
+        spec[name]["stability_margin"] = margin
+    return parse_spec(spec).designing_on(actuator_model=model)
+
+
+def test_a_delay_line_beyond_the_implemented_check_is_refused_before_the_synthesis(paper_raw):
+    # 10 ms at 500 kHz: the check's stacked loops asked 16.8 GiB ((90, 5010, 5010) doubles) before
+    spec = _on_delays(paper_raw, 0.01, 500e3, 0.0)
+    with pytest.raises(SpecError, match=r"^c1: a delay of 10 ms at 500000 Hz needs a delay line of 5001 samples"):
+        run_design(spec)
+    # the margin's delay counts too: 0.5 ms fits (252 samples), widened by 10 % of the range it does not (274)
+    fits = _on_delays(paper_raw, 0.5e-3, 500e3, 0.0)
+    check_implementation(fits, spec_actuator(fits))
+    wide = _on_delays(paper_raw, 0.5e-3, 500e3, 0.1)
+    refusal = r"0.545 ms at 500000 Hz needs a delay line of 274 samples .*at most 256.*margin widens the box's 0.5 ms"
+    with pytest.raises(SpecError, match=refusal):
+        check_implementation(wide, spec_actuator(wide))
+    # without the true-delay check there is no delay line to build
+    unchecked = spec.model_copy(update={"implementation": ImplementationSpec(check_true_delay=False)})
+    check_implementation(unchecked, spec_actuator(unchecked))
 
 
 def test_unreadable_spec_files_are_refused(tmp_path):

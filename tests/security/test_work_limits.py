@@ -145,6 +145,27 @@ def test_the_model_inline_is_validated_as_a_file_is(api):
     assert "modes.0.damping_ratio: Field required" in r.json()["message"]
 
 
+def test_a_model_too_big_to_check_is_refused_at_submission(api):
+    """Before: a 10 ms delay at 500 kHz was queued, and its worker asked for 16.8 GiB once the check was built."""
+    model = json.loads(default_actuator_path().read_text())
+    model["delay_s"]["max"] = model["nominal"]["delay_s"] = 0.01
+    before = len(api.get("/api/jobs", params={"limit": 1000}).json())
+    spec = _spec_with(actuator_model=model, implementation={"sample_rate_hz": 500000.0})
+    r = api.post("/api/designs", json={"spec": spec})
+    assert r.status_code == 422, r.text
+    (problem,) = r.json()["detail"]
+    assert problem["loc"] == ["body", "spec", "implementation", "sample_rate_hz"]
+    # the preset's stability margin (10 % of the delay range) widens 10 ms to 10.995 ms: ceil(5497.5) + 1 samples
+    assert problem["msg"].startswith("c1: a delay of 10.995 ms at 500000 Hz needs a delay line of 5499 samples")
+    assert "at most 256" in problem["msg"] and "widens the box's 10 ms" in problem["msg"]
+    model["delay_s"]["max"] = model["nominal"]["delay_s"] = 0.25e-3
+    model["static_gain_m_per_v"]["count"] = 100  # 3 x 100 x 5 models
+    r = api.post("/api/designs", json={"spec": _spec_with(actuator_model=model)})
+    assert r.status_code == 422, r.text
+    assert "the grid would hold 1500 models" in r.json()["message"]
+    assert len(api.get("/api/jobs", params={"limit": 1000}).json()) == before  # nothing queued
+
+
 @pytest.mark.parametrize("how", ["inline", "by name", "default"])
 def test_a_spec_with_the_model_inline_or_by_name_is_designed(api, how):
     model = json.loads(default_actuator_path().read_text())

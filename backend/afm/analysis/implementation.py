@@ -14,11 +14,25 @@ every eigenvalue is inside the unit circle.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import scipy.linalg
 
+from afm.errors import SpecError
 from afm.model.controller import Controller
 from afm.model.plant import ModelSet, modal_part
+
+#: longest delay line the check builds, in samples. Every loop's matrix is (modes + delay line +
+#: controller) square and a check stacks one per model, so the line bounds the memory: the largest
+#: grid (1000 models, 10 modes, order 20) at 256 samples stacks 0.7 GB; the paper's delay with its
+#: margin at the fastest rate (500 kHz) needs 136. Without it a 10 ms delay at 500 kHz asked 17 GiB.
+MAX_DELAY_SAMPLES = 256
+
+
+def delay_line_samples(delay_s: float, dt: float) -> int:
+    """Length of the shift register that holds a delay of ``delay_s`` sampled every ``dt`` seconds."""
+    return math.ceil(delay_s / dt) + 1
 
 
 def _zoh_many(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -43,6 +57,15 @@ def _controller_form(ctl: Controller, dt: float) -> tuple[np.ndarray, np.ndarray
     return E[:n, :n], E[:n, n], E[:n, n + 1]
 
 
+def delay_line_refusal(delay_s: float, dt: float) -> str:
+    """Why a delay is refused at this sample time, and what to change."""
+    return (
+        f"a delay of {delay_s * 1e3:g} ms at {1 / dt:g} Hz needs a delay line of "
+        f"{delay_line_samples(delay_s, dt)} samples in the implemented-loop check; at most {MAX_DELAY_SAMPLES}: "
+        "lower implementation.sample_rate_hz or the model's delay_s"
+    )
+
+
 class ImplementedLoops:
     """The models' side of the implemented loops, prepared once for many controllers.
 
@@ -52,6 +75,11 @@ class ImplementedLoops:
         Models whose last state is the Pade state (:func:`afm.model.modal_part`).
     dt : float
         Sample time of the implementation, s.
+
+    Raises
+    ------
+    SpecError
+        When the longest delay needs more than :data:`MAX_DELAY_SAMPLES` samples at ``dt``.
     """
 
     def __init__(self, models: ModelSet, dt: float):
@@ -63,7 +91,9 @@ class ImplementedLoops:
         self.Phi, self.Gam = _zoh_many(Am, Bm, dt)  # B_m carries the static gain
         self.dt = dt
         delays = models.delay_s / dt
-        self.m_hist = int(np.ceil(delays.max())) + 1
+        self.m_hist = delay_line_samples(float(models.delay_s.max()), dt)
+        if self.m_hist > MAX_DELAY_SAMPLES:
+            raise SpecError(delay_line_refusal(float(models.delay_s.max()), dt))
         # measured position y = w0 z[k - i0] + w1 z[k - i0 - 1], with z[k] = Cz x and z[k - j] = h_j
         n_p, m = self.n_p, self.m_hist
         self.cy_plant = np.zeros((self.g, n_p + m))

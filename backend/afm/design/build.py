@@ -15,7 +15,12 @@ from collections.abc import Callable
 import numpy as np
 
 import afm
-from afm.analysis.implementation import implemented_loop_radius
+from afm.analysis.implementation import (
+    MAX_DELAY_SAMPLES,
+    delay_line_refusal,
+    delay_line_samples,
+    implemented_loop_radius,
+)
 from afm.analysis.margins import stability_margins
 from afm.analysis.specs import SpecCheck, check_specs
 from afm.analysis.step import StepAnalysis, step_analysis
@@ -36,6 +41,7 @@ from afm_shared.schemas import (
     AssignmentDoc,
     CompensatorDoc,
     ControllerDoc,
+    ControllerSpec,
     DesignDocument,
     DesignSpec,
     ForcePIDDoc,
@@ -89,6 +95,38 @@ def spec_actuator(spec: DesignSpec) -> ActuatorFile:
     if spec.actuator_name is not None:
         return load_named_actuator(spec.actuator_name)
     return load_actuator(spec.actuator_file)
+
+
+def margin_models(params: ActuatorFile, cspec: ControllerSpec) -> ModelSet | None:
+    """The models beyond the box a robustified controller must also be stable on (``stability_margin``)."""
+    return box_corners(params, cspec.stability_margin) if cspec.stability_margin > 0 else None
+
+
+def check_implementation(spec: DesignSpec, params: ActuatorFile) -> None:
+    """Refuse, before any synthesis, a spec whose implemented-loop check could not be built.
+
+    With ``check_true_delay`` every candidate is closed in discrete time with
+    the true delay of each model, the grid's and the margin's: the longest
+    delay must fit the check's delay line at the sample rate
+    (:data:`afm.analysis.implementation.MAX_DELAY_SAMPLES`).
+
+    Raises
+    ------
+    SpecError
+        Naming the controller, the delay and the rate.
+    """
+    impl = spec.implementation
+    if not impl.check_true_delay:
+        return
+    dt = 1.0 / impl.sample_rate_hz
+    for name in ("c1", "c2"):
+        margin = margin_models(params, getattr(spec, name))
+        longest = params.delay_s.max if margin is None else max(params.delay_s.max, float(margin.delay_s.max()))
+        if delay_line_samples(longest, dt) > MAX_DELAY_SAMPLES:
+            why = delay_line_refusal(longest, dt)
+            if longest > params.delay_s.max:
+                why += f" (the stability margin widens the box's {params.delay_s.max * 1e3:g} ms to this delay)"
+            raise SpecError(f"{name}: {why}")
 
 
 def resolve_model(params: ActuatorFile, ref: ModelRef | None) -> PlantModel:
@@ -305,6 +343,7 @@ def run_design(spec: DesignSpec, *, workers: int = 1, progress: Progress | None 
         model, search history) that ``save_design`` writes.
     """
     params = spec_actuator(spec)
+    check_implementation(spec, params)
     grid = model_grid(params)
 
     def index_of(m: PlantModel) -> int | None:
@@ -334,7 +373,7 @@ def run_design(spec: DesignSpec, *, workers: int = 1, progress: Progress | None 
             resolve=lambda ref: resolve_model(params, ref),
             compensator_poles=spec.compensators.poles,
             implementation_dt=impl_dt,
-            margin_models=box_corners(params, cspec.stability_margin) if cspec.stability_margin > 0 else None,
+            margin_models=margin_models(params, cspec),
         )
         docs[name], _ = esa_controller_doc(res, grid, nom, cspec.specs, spec.analysis_steps, impl_dt)
         ctls[name] = res.controller

@@ -17,6 +17,14 @@ import math
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 ACTUATOR_FORMAT = "afm-actuator/1"
+#: models of the grid (actuators x gains x delays) at most: the paper's is 90; every candidate of a
+#: design is analysed on all of them, and 50 x 100 x 100 would be half a million
+MAX_GRID_MODELS = 1000
+#: plausibility bounds of a piezo Z stage and its encoder, for a file's values and a spec's model points:
+#: a value beyond one is almost always a unit slip (ms for s, nm/V for m/V)
+MAX_FUNDAMENTAL_HZ = 1e6
+MAX_STATIC_GAIN_M_PER_V = 1e-5
+MAX_DELAY_S = 0.1
 
 
 class _Strict(BaseModel):
@@ -25,7 +33,7 @@ class _Strict(BaseModel):
 
 class ActuatorEntry(_Strict):
     name: str = Field(min_length=1)
-    fundamental_hz: float = Field(gt=0, le=1e6)
+    fundamental_hz: float = Field(gt=0, le=MAX_FUNDAMENTAL_HZ)
 
 
 class Mode(_Strict):
@@ -102,13 +110,19 @@ class ActuatorFile(_Strict):
                 f"nominal.actuator is {self.nominal.actuator} but only {len(self.actuators)} actuators are listed"
             )
         g, d = self.static_gain_m_per_v, self.delay_s
+        n_grid = len(self.actuators) * g.count * d.count
+        if n_grid > MAX_GRID_MODELS:
+            raise ValueError(
+                f"the grid would hold {n_grid} models ({len(self.actuators)} actuators x {g.count} gains x "
+                f"{d.count} delays); at most {MAX_GRID_MODELS}"
+            )
         if not g.min <= self.nominal.static_gain_m_per_v <= g.max:
             raise ValueError("nominal.static_gain_m_per_v lies outside static_gain_m_per_v [min, max]")
         if not d.min <= self.nominal.delay_s <= d.max:
             raise ValueError("nominal.delay_s lies outside delay_s [min, max]")
-        if d.max > 0.1:
+        if d.max > MAX_DELAY_S:
             raise ValueError(f"delay_s.max = {d.max} s is implausible for an encoder (is it in ms?)")
-        if g.max > 1e-5:
+        if g.max > MAX_STATIC_GAIN_M_PER_V:
             raise ValueError(f"static_gain_m_per_v.max = {g.max} m/V is implausible (is it in nm/V?)")
         return self
 

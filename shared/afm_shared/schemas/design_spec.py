@@ -23,6 +23,8 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from .actuator import MAX_DELAY_S, MAX_FUNDAMENTAL_HZ, MAX_STATIC_GAIN_M_PER_V
+
 SPEC_FORMAT = "afm-design-spec/1"
 
 #: the actuator models the service ships and designs on by name (``afm/data/actuators/<name>.json``)
@@ -131,9 +133,9 @@ class ModelRef(_Strict):
     """A point of the uncertainty box: actuator (1-based) or fundamental, gain, delay."""
 
     actuator: int | None = Field(default=None, ge=1, description="1-based actuator index of the model file")
-    fundamental_hz: float | None = Field(default=None, gt=0)
-    static_gain_m_per_v: float = Field(gt=0)
-    delay_s: float = Field(gt=0)
+    fundamental_hz: float | None = Field(default=None, gt=0, le=MAX_FUNDAMENTAL_HZ)
+    static_gain_m_per_v: float = Field(gt=0, le=MAX_STATIC_GAIN_M_PER_V)
+    delay_s: float = Field(gt=0, le=MAX_DELAY_S)
 
     @model_validator(mode="after")
     def _one_dynamics(self) -> ModelRef:

@@ -8,7 +8,7 @@ from fastapi import HTTPException, Path, Response
 from fastapi.exceptions import RequestValidationError
 
 from afm.design import load_preset
-from afm.design.build import resolve_model, spec_actuator
+from afm.design.build import check_implementation, resolve_model, spec_actuator
 from afm.errors import ModelFileError, SpecError
 from afm.service.deps import JobsDep, OperatorDep, SettingsDep, StoreDep
 from afm.service.jobs import QueueFull
@@ -101,7 +101,7 @@ def _spec_of(body: DesignRequest) -> DesignSpec:
     spec = body.spec
     if spec.actuator_file is not None:  # the schema refuses it already; never let a path reach the file system
         raise _invalid(("body", "spec", "actuator_file"), ACTUATOR_FILE_REFUSED)
-    # the model and its points are checked here: they are cheap to build and a wrong one
+    # the model, its points and the implemented check's size are checked here: they are cheap and a wrong one
     # (an actuator the model does not have) would only fail in the worker
     where = "actuator_model" if spec.actuator_model is not None else "actuator_name"
     try:
@@ -117,4 +117,8 @@ def _spec_of(body: DesignRequest) -> DesignSpec:
                 resolve_model(params, ref)
             except SpecError as exc:
                 raise _invalid(("body", "spec", name, *loc), str(exc)) from None
+    try:
+        check_implementation(spec, params)
+    except SpecError as exc:
+        raise _invalid(("body", "spec", "implementation", "sample_rate_hz"), str(exc)) from None
     return spec

@@ -54,8 +54,31 @@ def _mutated(raw, path, value):
         (
             ("c1", "blocks", 1, "model"),
             {"fundamental_hz": 1e300, "static_gain_m_per_v": 1e-8, "delay_s": 1e-4},
-            "ModelRef].fundamental_hz: Input should be less than or equal to 1000000",
+            r"^spec: c1.blocks.1.model.point.fundamental_hz: Input should be less than or equal to 1000000$",
         ),
+        # a mistake is reported against the form it is written in, not as every form's complaints
+        (
+            ("c1", "blocks", 1, "model"),
+            "worse",
+            r"^spec: c1.blocks.1.model.name: Input should be 'nominal' or 'worst'$",
+        ),
+        (
+            ("c1", "blocks", 1, "model"),
+            3,
+            r"^spec: c1.blocks.1.model: a block's model is \"nominal\", \"worst\" or a model",
+        ),
+        (
+            ("c1", "blocks", 0, "poles", 1),
+            {"re": -3, "imag": 4},
+            r"^spec: c1.blocks.0.poles.1.pair.im: Field required; c1.blocks.0.poles.1.pair.imag: Extra inputs",
+        ),
+        (
+            ("c1", "blocks", 0, "poles", 1),
+            {"search": "real", "min_rad_s": 5},
+            r"^spec: c1.blocks.0.poles.1.search.max_rad_s: Field required$",
+        ),
+        (("c1", "blocks", 0, "poles", 1), [1, 2], r"^spec: c1.blocks.0.poles.1: a pole is a number .* or \{\"search\""),
+        (("c1", "blocks", 0, "poles", 1), True, r"^spec: c1.blocks.0.poles.1: a pole is a number"),
         (("compensators", "poles"), [-5e4, -5e4], "duplicate pole"),
         (("force_pid", "slope_hz_per_m"), 0.0, "non-zero"),
         (("c1", "unknown_field"), 3, "c1.unknown_field"),

@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, field_validator, model_validator
 
 from .actuator import MAX_DELAY_S, MAX_FUNDAMENTAL_HZ, MAX_STATIC_GAIN_M_PER_V
 
@@ -93,7 +93,28 @@ class PoleSearch(_Strict):
         return 2 if self.search == "pair" else 1
 
 
-PoleSlot = Annotated[float | ComplexPole | PoleSearch, Field(union_mode="left_to_right")]
+def _pole_kind(value: object) -> str | None:
+    """Which of the three forms a slot is written in, so that a mistake is reported against that form only."""
+    if isinstance(value, PoleSearch) or (isinstance(value, dict) and "search" in value):
+        return "search"
+    if isinstance(value, ComplexPole | dict):
+        return "pair"
+    if isinstance(value, int | float | str) and not isinstance(value, bool):
+        return "number"
+    return None
+
+
+#: a pole slot: a real pole (a number), a fixed complex pair ``{re, im}`` or a search slot ``{search, ...}``. The tags
+#: name the form in an error's place (``poles.1.pair.im: Field required``) instead of listing every form's complaints
+PoleSlot = Annotated[
+    Annotated[float, Tag("number")] | Annotated[ComplexPole, Tag("pair")] | Annotated[PoleSearch, Tag("search")],
+    Discriminator(
+        _pole_kind,
+        custom_error_type="pole_slot",
+        custom_error_message='a pole is a number (a real pole, rad/s), {"re", "im"} (a fixed complex pair) or '
+        '{"search", "min_rad_s", "max_rad_s"} (a pole the synthesis searches)',
+    ),
+]
 
 
 def slot_size(slot: float | ComplexPole | PoleSearch) -> int:
@@ -160,7 +181,15 @@ class ConstraintBlock(_Strict):
     ``observer_range_rad_s``.
     """
 
-    model: Literal["nominal", "worst"] | ModelRef = "worst"
+    model: Annotated[
+        Annotated[Literal["nominal", "worst"], Tag("name")] | Annotated[ModelRef, Tag("point")],
+        Discriminator(
+            lambda v: "name" if isinstance(v, str) else "point" if isinstance(v, dict | ModelRef) else None,
+            custom_error_type="block_model",
+            custom_error_message='a block\'s model is "nominal", "worst" or a model point '
+            '{"actuator" or "fundamental_hz", "static_gain_m_per_v", "delay_s"}',
+        ),
+    ] = "worst"
     poles: list[PoleSlot] = Field(min_length=1)
     observers: list[PoleSlot] | None = None
     observer_range_rad_s: tuple[float, float] = (30.0, 3.0e4)

@@ -109,6 +109,14 @@ def test_unknown_phases_are_refused(p2_raw):
         (("watchdog_s",), math.nan, "watchdog_s"),
         (("scenario", "initial_gap_m"), -1e-6, "initial_gap_m"),
         (("format",), "afm-protocol/0", "format"),
+        # a position is a number or anchored: a mistake is named in the form it is written in, and only there
+        (("phases", 0, "reference", "value"), {"anchor": "z_at_entri"}, r"value\.anchored\.anchor: Input should be "),
+        (("phases", 0, "reference", "value"), "far", r"value\.number: Input should be a valid number[^;]*$"),
+        (
+            ("phases", 0, "exits", 0, "when", "value"),
+            {"anchor": "detection_z", "offset": 1},
+            r"when\.value\.anchored\.offset: Extra inputs are not permitted$",
+        ),
     ],
 )
 def test_a_bad_protocol_parameter_is_named(p2_raw, path, value, named):

@@ -25,10 +25,10 @@ import math
 from collections.abc import Callable
 from importlib import resources
 from pathlib import Path
-from typing import Literal, get_args
+from typing import Annotated, Literal, get_args
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, field_validator, model_validator
 
 from afm.documents import read_json, validate_document
 from afm.errors import AFMError
@@ -86,7 +86,12 @@ class Anchored(_Strict):
         return _finite(v, "offset_m")
 
 
-Position = float | Anchored
+#: a position: metres, or anchored to something the run measured. A mistake is reported against the form it is
+#: written in (``value.anchored.anchor: ...``), not as both forms' complaints
+Position = Annotated[
+    Annotated[float, Tag("number")] | Annotated[Anchored, Tag("anchored")],
+    Discriminator(lambda v: "anchored" if isinstance(v, dict | Anchored) else "number"),
+]
 
 
 class Reference(_Strict):
@@ -135,7 +140,7 @@ class Condition(_Strict):
 
     signal: Signal
     op: Literal["<=", ">="]
-    value: float | Anchored
+    value: Position
     hold_s: float = Field(default=0.0, ge=0, le=60)
 
     @field_validator("value")

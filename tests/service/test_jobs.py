@@ -5,11 +5,14 @@ from __future__ import annotations
 import copy
 import json
 import os
+import signal
 import time
+from pathlib import Path
 
 import pytest
 
 from afm.design import dumps_design, parse_design
+from afm.service.jobs import DESIGN_WORKER_NICENESS, DESIGN_WORKER_OOM_SCORE_ADJ
 
 from .conftest import serve_in_thread, small_spec, spawned_workers, wait_job
 
@@ -86,6 +89,37 @@ def test_cancelling_a_running_job_terminates_its_worker(service, api):
     assert r.status_code == 409 and "already cancelled" in r.json()["detail"]
     kinds = [e.kind for e in service.app.state.store.events.list()]
     assert "job_cancelled" in kinds
+
+
+def _proc_value(pid: int, name: str) -> int | None:
+    try:
+        if name == "nice":
+            return int((Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[16])
+        return int((Path("/proc") / str(pid) / name).read_text())
+    except (OSError, ValueError):
+        return None  # the process ended while we looked
+
+
+def test_a_worker_killed_as_memory_runs_out_fails_its_job_saying_so(service, api):
+    """The worker is the first the out-of-memory killer takes, at low priority; its SIGKILL fails the job by name."""
+    before = spawned_workers(os.getpid())
+    job_id = api.post("/api/designs", json={"preset": "paper"}).json()["job_id"]
+    wait_job(api, job_id, until=lambda s: s != "queued")
+    (worker,) = spawned_workers(os.getpid()) - before
+    deadline = time.monotonic() + 60
+    while _proc_value(worker, "oom_score_adj") != DESIGN_WORKER_OOM_SCORE_ADJ:  # set once the worker has started
+        assert time.monotonic() < deadline, f"oom_score_adj {_proc_value(worker, 'oom_score_adj')}"
+        time.sleep(0.05)
+    assert _proc_value(worker, "nice") == min(os.nice(0) + DESIGN_WORKER_NICENESS, 19)  # 19: the lowest there is
+    os.kill(worker, signal.SIGKILL)  # what the kernel does when the machine runs out of memory
+    job = wait_job(api, job_id)[-1]
+    assert job["state"] == "failed" and job["result_id"] is None
+    assert (
+        job["message"]
+        == "the worker process was killed by SIGKILL (the machine ran out of memory, or someone killed it)"
+    )
+    next_job = api.post("/api/designs", json={"spec": small_spec()}).json()["job_id"]
+    assert wait_job(api, next_job)[-1]["state"] == "done"  # the runner goes on with the queue
 
 
 def test_jobs_run_one_at_a_time_and_a_queued_one_can_be_cancelled(api):

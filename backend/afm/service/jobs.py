@@ -15,11 +15,13 @@ only, under one lock, so a job cannot be both cancelled and done.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import multiprocessing
 import os
 import queue
+import signal
 import threading
 import time
 import traceback
@@ -28,6 +30,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from multiprocessing.connection import Connection
 from multiprocessing.process import BaseProcess
+from pathlib import Path
 
 from afm.children import die_with_parent
 from afm.design import dumps_design, parse_spec, run_design
@@ -44,6 +47,15 @@ ProgressListener = Callable[[str, float, str], None]
 PROGRESS_INTERVAL_S = 0.1
 #: design workers run this much below the service (nice): the live loop and the UI keep the CPU they need
 DESIGN_WORKER_NICENESS = 10
+#: a design worker's ``/proc/self/oom_score_adj``: the most (1000), so that a machine out of memory ends the
+#: design job, which fails saying so, and not the live loop, the service or the UI
+DESIGN_WORKER_OOM_SCORE_ADJ = 1000
+
+
+def _first_to_go_when_memory_runs_out() -> None:
+    """Offer this process to Linux's out-of-memory killer first (raising one's own score needs no privilege)."""
+    with contextlib.suppress(OSError):  # not Linux, or no /proc: the specs' size bounds are what is left
+        Path("/proc/self/oom_score_adj").write_text(f"{DESIGN_WORKER_OOM_SCORE_ADJ}\n")
 
 
 class JobConflict(AFMError):
@@ -63,6 +75,7 @@ def design_worker(spec_json: str, conn: Connection, parent_pid: int) -> None:
     """
     die_with_parent(parent_pid)  # a killed service takes its worker along
     os.nice(DESIGN_WORKER_NICENESS)  # the service process (the live loop) must keep priority
+    _first_to_go_when_memory_runs_out()
     last = 0.0
 
     def progress(fraction: float, message: str) -> None:
@@ -84,6 +97,19 @@ def design_worker(spec_json: str, conn: Connection, parent_pid: int) -> None:
         conn.send(("failed", f"internal error in the synthesis ({type(exc).__name__}: {exc})"))
     finally:
         conn.close()
+
+
+def _ended_without_result(exitcode: int | None) -> str:
+    """Why a job failed whose worker ended without sending its result."""
+    if exitcode is not None and exitcode < 0:
+        try:
+            name = signal.Signals(-exitcode).name
+        except ValueError:
+            name = f"signal {-exitcode}"
+        # the kernel's out-of-memory killer sends SIGKILL, and the worker is its first choice
+        hint = " (the machine ran out of memory, or someone killed it)" if -exitcode == signal.SIGKILL else ""
+        return f"the worker process was killed by {name}{hint}"
+    return f"the worker process ended without a result (exit code {exitcode})"
 
 
 @dataclass
@@ -285,11 +311,7 @@ class JobRunner:
             if self._store.jobs.get(job_id).finished:  # cancelled meanwhile: its result is discarded
                 return
             if outcome is None:
-                why = (
-                    "interrupted by a service shutdown"
-                    if self._closing
-                    else f"the worker process ended without a result (exit code {exitcode})"
-                )
+                why = "interrupted by a service shutdown" if self._closing else _ended_without_result(exitcode)
                 self._store.jobs.finish(job_id, "failed", why)
             elif outcome[0] == "done":
                 _, document, meta = outcome

@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import re
 import time
 
 import httpx
@@ -21,7 +22,7 @@ import websockets
 from afm_shared.schemas import SweepRequest
 from afm_shared.sweep_csv import read_sweep_csv
 from tests.aio import run_in_own_loop
-from tests.service.conftest import SIM_SPEED, serve_cli, wait_loop
+from tests.service.conftest import SIM_SPEED, serve_cli, serve_in_thread, wait_loop
 
 pytestmark = [pytest.mark.xdist_group("live"), pytest.mark.slow]
 
@@ -224,6 +225,22 @@ def test_a_design_cannot_be_loaded_while_landed(service, op, landed):
     r = op.post("/api/loop/design", json={"design_id": "paper-default"})
     assert r.status_code == 409 and "retracted" in r.json()["detail"]
     assert op.post("/api/loop/design", json={"design_id": "nope"}).status_code == 404
+
+
+def test_a_design_the_loop_could_not_hold_is_refused_and_the_loop_keeps_its_own(tmp_path):
+    from afm.design import dumps_design
+    from afm.store import DesignMeta
+    from tests.targets.test_design_rate_check import REFUSAL, wrong_sign_design
+
+    doc = wrong_sign_design()
+    with serve_in_thread(tmp_path / "data", live_loop=True) as svc, svc.client("operator-1") as op:
+        svc.app.state.store.designs.add("wrong-sign", dumps_design(doc), DesignMeta.of(doc), "job")  # as a job would
+        wait_loop(op, lambda s: s["mode"] == "retracted", 30)
+        r = op.post("/api/loop/design", json={"design_id": "wrong-sign"})
+        assert r.status_code == 409, r.text
+        assert re.match(REFUSAL, r.json()["detail"]), r.json()
+        st = op.get("/api/loop").json()
+        assert st["design_id"] == "paper-default" and st["mode"] == "retracted"
 
 
 def test_a_sweep_is_recorded_listed_and_downloaded_with_both_branches(service, op, recorded_sweep):

@@ -41,7 +41,15 @@ from afm.plans.supervisor import RETRACT_PHASES
 from afm.simulation.discrete import discretise_controller
 from afm.simulation.probe import ProbeParams, load_probe
 from afm.targets import wire
-from afm.targets.target import CommandRefused, EventSource, LoopStats, SweepSink, TargetOffline, TelemetryRing
+from afm.targets.target import (
+    CommandRefused,
+    EventSource,
+    LoopStats,
+    SweepSink,
+    TargetOffline,
+    TelemetryRing,
+    check_runs_at,
+)
 from afm_shared.schemas import DesignDocument, LoopState, SafetyLimits, SweepRequest, SwitchInfo
 
 log = logging.getLogger("afm.remote")
@@ -417,8 +425,12 @@ class RemoteTarget(EventSource):
         return _number(r, "delta_f_hz", "force_setpoint")
 
     def load_design(self, design: DesignDocument, design_id: str) -> None:
-        """Upload a new design (``install``): refused by the target unless the tip is retracted."""
+        """Upload a new design (``install``): refused by the target unless the tip is retracted.
+
+        Refused here first when a controller would be unstable at the target's rate (:func:`check_runs_at`).
+        """
         link = self._online_link()
+        check_runs_at(design, design_id, link.hello.sample_rate_hz)
         template = self._template(design, design_id, link.hello.sample_rate_hz)
         build = lambda i: template.model_copy(update={"id": i, "mode": "install"})  # noqa: E731
         r = self._command(build, "upload", UPLOAD_TIMEOUT_S)

@@ -39,7 +39,7 @@ from afm.realtime import normal_scheduling, request_real_time
 from afm.simulation import kernel as kn
 from afm.simulation.config import SimConfig, load_sim_config
 from afm.simulation.engine import SimulationDiverged, Simulator
-from afm.targets.target import CommandRefused, EventSource, LoopStats, TelemetryRing
+from afm.targets.target import CommandRefused, EventSource, LoopStats, TelemetryRing, check_runs_at
 from afm_shared.schemas import CONTROLLER_CODES, DesignDocument, LoopState, SafetyLimits, SweepRequest, SwitchInfo
 
 log = logging.getLogger("afm.targets.sim")
@@ -405,7 +405,11 @@ class SimTarget(EventSource):
         protocols: Mapping[str, Plan] | None = None,
         where: str = "the live loop",
     ) -> None:
-        """Run another design (tip retracted only); ``adapt`` and ``protocols`` replace the ones given at start."""
+        """Run another design (tip retracted only); ``adapt`` and ``protocols`` replace the ones given at start.
+
+        Refused when a controller would be unstable at this loop's rate (:func:`check_runs_at`).
+        """
+        check_runs_at(design, design_id, self.config.sample_rate_hz)  # here, not on the loop's thread: 10 ms and more
 
         def go():
             if self.mode not in ("retracted", "fault") or not self.sim.fine_retracted or self.sim.withdrawing:

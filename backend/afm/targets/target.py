@@ -18,7 +18,9 @@ from typing import Protocol
 
 import numpy as np
 
-from afm.errors import AFMError
+from afm.analysis.implementation import implemented_loop_radius
+from afm.design import controller_from_doc, models_from_doc
+from afm.errors import AFMError, SpecError
 from afm.plans.sweep import SweepSink
 from afm_shared.schemas import DesignDocument, LoopState, SweepRequest, SwitchInfo
 from afm_shared.schemas.loop import TELEMETRY_COLUMNS
@@ -30,6 +32,38 @@ class CommandRefused(AFMError):
 
 class TargetOffline(AFMError):
     """The hardware target does not answer."""
+
+
+def check_runs_at(design: DesignDocument, design_id: str, sample_rate_hz: float) -> None:
+    """Refuse a design whose controllers the loop could not hold at this rate.
+
+    A design is checked as implemented at its spec's
+    ``implementation.sample_rate_hz``; a target running at another rate
+    discretises its controllers at its own. Both controllers, as the target
+    would run them (observer form, zero-order hold, the true delay), must be
+    stable on every model of the design's grid: an unstable controller 1
+    would swing the retracted tip through its whole travel.
+
+    Raises
+    ------
+    CommandRefused
+        Naming the controller, how many models, the worst one and the rate.
+    """
+    grid = models_from_doc(design)
+    for name in ("c1", "c2"):
+        try:
+            radius = implemented_loop_radius(grid, controller_from_doc(getattr(design, name)), 1.0 / sample_rate_hz)
+        except SpecError as exc:
+            raise CommandRefused(f"design {design_id} cannot be checked at {sample_rate_hz:g} Hz: {exc}") from None
+        unstable = radius >= 1.0
+        if unstable.any():
+            worst = int(np.argmax(radius))
+            raise CommandRefused(
+                f"design {design_id}: {name} is unstable as implemented at {sample_rate_hz:g} Hz on "
+                f"{int(unstable.sum())} of its {len(grid)} models (spectral radius up to {radius[worst]:.4g}, on "
+                f"{grid[worst].label()}): a design job checks this at its spec's implementation.sample_rate_hz, "
+                f"which must be {sample_rate_hz:g} Hz for this target"
+            )
 
 
 @dataclass(frozen=True)

@@ -229,6 +229,7 @@ def test_a_design_cannot_be_loaded_while_landed(service, op, landed):
 
 def test_a_design_the_loop_could_not_hold_is_refused_and_the_loop_keeps_its_own(tmp_path):
     from afm.design import dumps_design
+    from afm.service.routers.loop import LOOP_DESIGN_KEY
     from afm.store import DesignMeta
     from tests.targets.test_design_rate_check import REFUSAL, wrong_sign_design
 
@@ -241,6 +242,12 @@ def test_a_design_the_loop_could_not_hold_is_refused_and_the_loop_keeps_its_own(
         assert re.match(REFUSAL, r.json()["detail"]), r.json()
         st = op.get("/api/loop").json()
         assert st["design_id"] == "paper-default" and st["mode"] == "retracted"
+        # as if it had been loaded at another rate (another simulation file) before this start
+        svc.app.state.store.settings.set(LOOP_DESIGN_KEY, "wrong-sign")
+    with serve_in_thread(tmp_path / "data", live_loop=True) as svc, svc.client("reader") as c:
+        assert c.get("/api/loop").json()["design_id"] == "paper-default"  # the start checks it too
+        (ev,) = c.get("/api/events", params={"kind": "design_refused"}).json()["events"]
+        assert re.match(REFUSAL, ev["message"]) and ev["message"].endswith("starts with the bundled design instead")
 
 
 def test_a_sweep_is_recorded_listed_and_downloaded_with_both_branches(service, op, recorded_sweep):

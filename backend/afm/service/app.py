@@ -43,7 +43,7 @@ from afm.service.routers.loop import LOOP_DESIGN_KEY
 from afm.service.security import Lease, install_log_scrubber, prepare_data_folder, resolve_operator_token
 from afm.service.settings import Settings
 from afm.store import BUNDLED_DESIGN_ID, DesignMeta, Store, UnknownIdError
-from afm.targets.target import TargetOffline
+from afm.targets.target import CommandRefused, TargetOffline, check_runs_at
 
 DESCRIPTION = """Control service of the AFM robust hybrid controller.
 
@@ -168,12 +168,20 @@ def make_target(settings: Settings, store: Store):
     if spec.kind == "sim" and settings.loop_process:
         from afm.targets.loop_process import LoopProcessTarget
 
+        # the child checks the design at its rate when it is uploaded, and keeps its own if it refuses
         return LoopProcessTarget(doc, design_id, sim_file=settings.sim_file, speed=settings.sim_speed)
     if spec.kind == "sim":
         from afm.simulation.config import load_sim_config
         from afm.targets.sim import SimTarget
 
-        return SimTarget(doc, design_id, load_sim_config(settings.sim_file), speed=settings.sim_speed)
+        config = load_sim_config(settings.sim_file)
+        try:  # checked when it was loaded, but perhaps at another rate (another --sim-file)
+            check_runs_at(doc, design_id, config.sample_rate_hz)
+        except CommandRefused as exc:
+            store.log_event("design_refused", f"{exc}; the live loop starts with the bundled design instead")
+            design_id = BUNDLED_DESIGN_ID
+            doc = parse_design(json.loads(store.designs.document(design_id)), f"design {design_id}")
+        return SimTarget(doc, design_id, config, speed=settings.sim_speed)
     from afm.targets.remote import RemoteTarget
 
     return RemoteTarget(spec.host, spec.port, doc, design_id)

@@ -381,16 +381,23 @@ def test_a_backend_that_does_not_read_loses_telemetry_not_the_loop(raw_clients, 
         r = c.request(lambda i: upload.model_copy(update={"id": i}))
         assert r["type"] == "ack"
         st0 = c.recv_until(lambda m: m["type"] == "state", 10)
-        t0 = time.monotonic()
-        time.sleep(1.0)  # pinging, never reading: the target's sends back up
-        st1 = c.recv_until(lambda m: m["type"] == "state" and m["state"]["time_s"] > st0["state"]["time_s"] + 0.9, 10)
-        elapsed = time.monotonic() - t0
-        # the loop kept real time meanwhile: its clock advanced with the wall clock (some slack for a busy machine)
-        assert st1["state"]["time_s"] - st0["state"]["time_s"] > 0.6 * 1.0
+        # pinging, never reading: the target's sends back up until its send buffer is full, and it then drops what
+        # lags. How soon that happens depends on the loop's pace on this machine (a fresh run met a loaded one whose
+        # 1 s pause still fit the buffers): each round pauses twice as long, until the target has had to drop
+        dropped = 0
+        for pause_s in (1.0, 2.0, 4.0, 8.0, 16.0):
+            n_seen = len(c.seen)
+            time.sleep(pause_s)
+            # the loop ran on meanwhile: its clock advanced with the wall clock (some slack for a busy machine)
+            later = st0["state"]["time_s"] + 0.6 * pause_s
+            c.recv_until(lambda m, t=later: m["type"] == "state" and m["state"]["time_s"] > t, 30)
+            dropped = sum(m["dropped"] for m in c.seen[n_seen:] if m["type"] == "telemetry")
+            if dropped:
+                break
+            st0 = c.recv_until(lambda m: m["type"] == "state", 10)
         blocks = [m for m in c.seen if m["type"] == "telemetry"]
         seen = [(b["first_sample"], len(b["columns"]["t_s"]) // 8, b["dropped"]) for b in blocks]
-        assert sum(b["dropped"] for b in blocks) > 0, f"a backend this slow must be told it lost samples: {seen}"
+        assert dropped > 0, f"a backend this slow must be told it lost samples: {seen}"
         for (f0, n0, _), (f1, _, d1) in itertools.pairwise(seen):
             assert f1 - (f0 + n0) == d1  # every gap is announced
-        assert elapsed < 10
         assert c.request(lambda i: Ping(id=i, t=0.0))["type"] == "ack"  # and the link is still up

@@ -231,7 +231,7 @@ def test_a_design_the_loop_could_not_hold_is_refused_and_the_loop_keeps_its_own(
     from afm.design import dumps_design
     from afm.service.routers.loop import LOOP_DESIGN_KEY
     from afm.store import DesignMeta
-    from tests.targets.test_design_rate_check import REFUSAL, wrong_sign_design
+    from tests.targets.conftest import WRONG_SIGN_REFUSAL, wrong_sign_design
 
     doc = wrong_sign_design()
     with serve_in_thread(tmp_path / "data", live_loop=True) as svc, svc.client("operator-1") as op:
@@ -239,7 +239,7 @@ def test_a_design_the_loop_could_not_hold_is_refused_and_the_loop_keeps_its_own(
         wait_loop(op, lambda s: s["mode"] == "retracted", 30)
         r = op.post("/api/loop/design", json={"design_id": "wrong-sign"})
         assert r.status_code == 409, r.text
-        assert re.match(REFUSAL, r.json()["detail"]), r.json()
+        assert re.match(WRONG_SIGN_REFUSAL, r.json()["detail"]), r.json()
         st = op.get("/api/loop").json()
         assert st["design_id"] == "paper-default" and st["mode"] == "retracted"
         # as if it had been loaded at another rate (another simulation file) before this start
@@ -247,7 +247,9 @@ def test_a_design_the_loop_could_not_hold_is_refused_and_the_loop_keeps_its_own(
     with serve_in_thread(tmp_path / "data", live_loop=True) as svc, svc.client("reader") as c:
         assert c.get("/api/loop").json()["design_id"] == "paper-default"  # the start checks it too
         (ev,) = c.get("/api/events", params={"kind": "design_refused"}).json()["events"]
-        assert re.match(REFUSAL, ev["message"]) and ev["message"].endswith("starts with the bundled design instead")
+        assert re.match(WRONG_SIGN_REFUSAL, ev["message"]) and ev["message"].endswith(
+            "starts with the bundled design instead"
+        )
 
 
 def test_a_sweep_is_recorded_listed_and_downloaded_with_both_branches(service, op, recorded_sweep):

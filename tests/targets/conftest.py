@@ -5,6 +5,7 @@ free port with its own data folder, reads what it prints, and kills it at
 teardown whatever happened (SIGKILL if it does not stop). :class:`RawClient`
 speaks ``afm-target/1`` directly to an emulator, with the protocol module's
 own encoder, for the tests that play a misbehaving or vanishing backend.
+:func:`wrong_sign_design` is a design no target may load.
 """
 
 from __future__ import annotations
@@ -24,13 +25,29 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import httpx
+import numpy as np
 import pytest
 
+from afm.design import load_design
 from afm.targets.wire import PROTOCOL_VERSION, BackendHello, FrameDecoder, Ping, decode, encode
+from afm_shared.schemas import DesignDocument
 from tests.service.conftest import SIM_SPEED, keep_lease_id
 
 #: process start-up is seconds on a quiet machine; CI machines are not always quiet
 START_TIMEOUT_S = 90.0
+
+#: how a target refuses :func:`wrong_sign_design` at the suite's simulation rate
+WRONG_SIGN_REFUSAL = (
+    r"design wrong-sign: c1 is unstable as implemented at 50000 Hz on 90 of its 90 models \(spectral radius"
+)
+
+
+def wrong_sign_design() -> DesignDocument:
+    """The paper design with c1's sign flipped: positive feedback around its integrator, unstable on every model
+    at every rate (so that no assertion depends on how a search came out on this CPU)."""
+    doc = load_design()
+    flipped = {k: (-np.array(getattr(doc.c1, k))).tolist() for k in ("Cc", "Dcy", "Dcr")}
+    return doc.model_copy(update={"c1": doc.c1.model_copy(update=flipped)})
 
 
 def clean_env() -> dict[str, str]:

@@ -6,16 +6,13 @@ Before, any stored design was loaded: a small-budget design job's c1 (its
 first iteration only, unchecked as implemented) swung the "retracted" tip of
 the simulated instrument between -905 and +2175 nm within a second.
 
-The design used here is the paper's with c1's sign flipped: positive
-feedback around its integrator, unstable on every model at every rate, so
-nothing depends on how a search came out on this CPU.
+The design refused here is :func:`tests.targets.conftest.wrong_sign_design`.
 """
 
 from __future__ import annotations
 
 import time
 
-import numpy as np
 import pytest
 
 import afm.targets.remote as remote
@@ -24,14 +21,7 @@ from afm.targets.loop_process import LoopProcessTarget
 from afm.targets.sim import SimTarget
 from afm.targets.target import CommandRefused, check_runs_at
 from tests.service.conftest import SIM_SPEED
-
-REFUSAL = r"design wrong-sign: c1 is unstable as implemented at 50000 Hz on 90 of its 90 models \(spectral radius"
-
-
-def wrong_sign_design():
-    doc = load_design()
-    flipped = {k: (-np.array(getattr(doc.c1, k))).tolist() for k in ("Cc", "Dcy", "Dcr")}
-    return doc.model_copy(update={"c1": doc.c1.model_copy(update=flipped)})
+from tests.targets.conftest import WRONG_SIGN_REFUSAL, wrong_sign_design
 
 
 def test_the_check_refuses_an_unstable_controller_at_every_rate_and_passes_the_paper_design():
@@ -46,7 +36,7 @@ def test_the_simulated_target_refuses_it_and_runs_on_with_its_design():
     target.start()
     try:
         t0 = target.state().time_s
-        with pytest.raises(CommandRefused, match=REFUSAL):
+        with pytest.raises(CommandRefused, match=WRONG_SIGN_REFUSAL):
             target.load_design(wrong_sign_design(), "wrong-sign")
         deadline = time.monotonic() + 30
         while target.state().time_s <= t0:
@@ -66,10 +56,10 @@ def test_the_loop_process_refuses_it_even_when_the_services_check_is_taken_away(
         while not target.online:
             assert time.monotonic() < deadline, "the loop process did not come online"
             time.sleep(0.05)
-        with pytest.raises(CommandRefused, match=REFUSAL):  # the service's side, before anything is sent
+        with pytest.raises(CommandRefused, match=WRONG_SIGN_REFUSAL):  # the service's side, before anything is sent
             target.load_design(wrong_sign_design(), "wrong-sign")
         monkeypatch.setattr(remote, "check_runs_at", lambda *args: None)
-        with pytest.raises(CommandRefused, match=REFUSAL):  # the target's own, in the other process
+        with pytest.raises(CommandRefused, match=WRONG_SIGN_REFUSAL):  # the target's own, in the other process
             target.load_design(wrong_sign_design(), "wrong-sign")
         assert target.state().design_id == "paper-default" and target.state().mode == "retracted"
     finally:

@@ -92,9 +92,10 @@ class ImplementedLoops:
         self.Phi, self.Gam = _zoh_many(Am, Bm, dt)  # B_m carries the static gain
         self.dt = dt
         delays = models.delay_s / dt
-        self.m_hist = delay_line_samples(float(models.delay_s.max()), dt)
+        longest = float(models.delay_s.max())
+        self.m_hist = delay_line_samples(longest, dt)
         if self.m_hist > MAX_DELAY_SAMPLES:
-            raise SpecError(delay_line_refusal(float(models.delay_s.max()), dt))
+            raise SpecError(delay_line_refusal(longest, dt))
         # measured position y = w0 z[k - i0] + w1 z[k - i0 - 1], with z[k] = Cz x and z[k - j] = h_j
         n_p, m = self.n_p, self.m_hist
         self.cy_plant = np.zeros((self.g, n_p + m))

@@ -409,7 +409,8 @@ class SimTarget(EventSource):
 
         Refused when a controller would be unstable at this loop's rate (:func:`check_runs_at`).
         """
-        check_runs_at(design, design_id, self.config.sample_rate_hz)  # here, not on the loop's thread: 10 ms and more
+        # here, not on the loop's thread: an eigenvalue problem per model
+        check_runs_at(design, design_id, self.config.sample_rate_hz)
 
         def go():
             if self.mode not in ("retracted", "fault") or not self.sim.fine_retracted or self.sim.withdrawing:

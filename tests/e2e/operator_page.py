@@ -26,6 +26,10 @@ def wait_until(what: str, check: Callable[[], object], timeout_s: float = 20.0, 
     return value
 
 
+# the id of the recorded sweep whose curve the Sweeps tab shows, or null
+_RECORDED_CURVE_JS = "() => document.querySelector('[data-testid=curve-title]')?.dataset.sweep ?? null"
+
+
 class OperatorPage:
     def __init__(self, page: Page):
         self.page = page
@@ -138,8 +142,15 @@ class OperatorPage:
         expect(request).to_have_attribute("data-omega-rad-s", f"{omega_rad_s:g}", timeout=15_000)
         expect(request).to_have_attribute("data-amplitude-nm", f"{amplitude_nm:g}", timeout=15_000)
         expect(request).to_have_attribute("data-cycles", f"{cycles:g}", timeout=15_000)
+        before = self.page.evaluate(_RECORDED_CURVE_JS)
         self.click("Start sweep")
-        self.expect_mode("sweeping")
+        # not the "sweeping" mode: it lasts about a second, and a loaded browser may never draw it (a CI run's did
+        # not). What stays is the finished sweep's stored curve, titled with its id, and the held tip after it.
+        self.page.wait_for_function(
+            f"(before) => {{ const id = ({_RECORDED_CURVE_JS})(); return id !== null && id !== before; }}",
+            arg=before,
+            timeout=timeout_ms,
+        )
         self.expect_mode("in_contact_region", timeout_ms=timeout_ms)
 
     def dismiss_notifications(self) -> None:

@@ -10,6 +10,7 @@ twice. The restart test stops its service, so it has one of its own.
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
 import math
 import re
@@ -227,16 +228,18 @@ def test_a_design_cannot_be_loaded_while_landed(service, op, landed):
     assert op.post("/api/loop/design", json={"design_id": "nope"}).status_code == 404
 
 
-def test_a_design_the_loop_could_not_hold_is_refused_and_the_loop_keeps_its_own(tmp_path):
+@pytest.mark.parametrize("loop_process", [False, True], ids=["in-process", "loop-process"])
+def test_a_design_the_loop_could_not_hold_is_refused_and_the_loop_keeps_its_own(tmp_path, loop_process):
     from afm.design import dumps_design
     from afm.service.routers.loop import LOOP_DESIGN_KEY
     from afm.store import DesignMeta
     from tests.targets.conftest import WRONG_SIGN_REFUSAL, wrong_sign_design
 
     doc = wrong_sign_design()
-    with serve_in_thread(tmp_path / "data", live_loop=True) as svc, svc.client("operator-1") as op:
+    serve = functools.partial(serve_in_thread, tmp_path / "data", live_loop=True, loop_process=loop_process)
+    with serve() as svc, svc.client("operator-1") as op:
         svc.app.state.store.designs.add("wrong-sign", dumps_design(doc), DesignMeta.of(doc), "job")  # as a job would
-        wait_loop(op, lambda s: s["mode"] == "retracted", 30)
+        wait_loop(op, lambda s: s.get("mode") == "retracted", 60)
         r = op.post("/api/loop/design", json={"design_id": "wrong-sign"})
         assert r.status_code == 409, r.text
         assert re.match(WRONG_SIGN_REFUSAL, r.json()["detail"]), r.json()
@@ -244,11 +247,13 @@ def test_a_design_the_loop_could_not_hold_is_refused_and_the_loop_keeps_its_own(
         assert st["design_id"] == "paper-default" and st["mode"] == "retracted"
         # as if it had been loaded at another rate (another simulation file) before this start
         svc.app.state.store.settings.set(LOOP_DESIGN_KEY, "wrong-sign")
-    with serve_in_thread(tmp_path / "data", live_loop=True) as svc, svc.client("reader") as c:
-        assert c.get("/api/loop").json()["design_id"] == "paper-default"  # the start checks it too
+    with serve() as svc, svc.client("reader") as c:
+        # the start checks it too (a loop process's link, at its handshake)
+        st = wait_loop(c, lambda s: s.get("target_online"), 60)
+        assert st["design_id"] == "paper-default" and st["mode"] == "retracted"
         (ev,) = c.get("/api/events", params={"kind": "design_refused"}).json()["events"]
         assert re.match(WRONG_SIGN_REFUSAL, ev["message"]) and ev["message"].endswith(
-            "starts with the bundled design instead"
+            "starts with design paper-default instead"
         )
 
 

@@ -11,6 +11,7 @@ The design refused here is :func:`tests.targets.conftest.wrong_sign_design`.
 
 from __future__ import annotations
 
+import re
 import time
 
 import pytest
@@ -62,5 +63,54 @@ def test_the_loop_process_refuses_it_even_when_the_services_check_is_taken_away(
         with pytest.raises(CommandRefused, match=WRONG_SIGN_REFUSAL):  # the target's own, in the other process
             target.load_design(wrong_sign_design(), "wrong-sign")
         assert target.state().design_id == "paper-default" and target.state().mode == "retracted"
+    finally:
+        target.stop()
+
+
+def _wait(what: str, check, timeout_s: float = 60.0):
+    deadline = time.monotonic() + timeout_s
+    while not (value := check()):
+        assert time.monotonic() < deadline, f"{what}: not after {timeout_s:g} s"
+        time.sleep(0.05)
+    return value
+
+
+def test_a_loop_process_started_with_it_runs_the_fallback_and_says_why():
+    """A service starting with it stored as the loop's design (loaded at another rate): the bundled one runs."""
+    events: list[dict] = []
+    target = LoopProcessTarget(wrong_sign_design(), "wrong-sign", fallback=lambda: (load_design(), "paper-default"))
+    target.subscribe(events.append)
+    try:
+        target.start()
+        _wait("the loop process online", lambda: target.online)
+        st = target.state()
+        assert st.design_id == "paper-default" and st.mode == "retracted"
+        (refused,) = [e for e in events if e["kind"] == "design_refused"]
+        assert re.match(WRONG_SIGN_REFUSAL, refused["message"])
+        assert refused["message"].endswith("the live loop starts with design paper-default instead")
+    finally:
+        target.stop()
+
+
+def test_without_a_design_the_loop_could_hold_nothing_is_uploaded():
+    target = LoopProcessTarget(wrong_sign_design(), "wrong-sign")  # no fallback
+    try:
+        target.start()
+        reason = _wait("the link saying why", lambda: target.last_error)
+        assert re.match("nothing uploaded: " + WRONG_SIGN_REFUSAL, reason), reason
+        assert not target.online and target.child.poll() is None  # the child runs no loop: its tip held retracted
+    finally:
+        target.stop()
+
+
+def test_the_emulator_refuses_it_as_its_first_design_when_the_services_check_is_taken_away(monkeypatch):
+    """Before, an emulator with no loop yet built one from whatever was uploaded first: this design diverged."""
+    monkeypatch.setattr(remote, "check_runs_at", lambda *args: None)
+    target = LoopProcessTarget(wrong_sign_design(), "wrong-sign")
+    try:
+        target.start()
+        reason = _wait("the link saying why", lambda: target.last_error)
+        assert re.match("the target refused the design wrong-sign: " + WRONG_SIGN_REFUSAL, reason), reason
+        assert not target.online and target.child.poll() is None
     finally:
         target.stop()

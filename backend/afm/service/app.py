@@ -44,6 +44,7 @@ from afm.service.security import Lease, install_log_scrubber, prepare_data_folde
 from afm.service.settings import Settings
 from afm.store import BUNDLED_DESIGN_ID, DesignMeta, Store, UnknownIdError
 from afm.targets.target import CommandRefused, TargetOffline, check_runs_at
+from afm_shared.schemas import DesignDocument
 
 DESCRIPTION = """Control service of the AFM robust hybrid controller.
 
@@ -164,12 +165,18 @@ def make_target(settings: Settings, store: Store):
     if not store.designs.exists(design_id):
         design_id = BUNDLED_DESIGN_ID
     doc = parse_design(json.loads(store.designs.document(design_id)), f"design {design_id}")
+
+    def bundled() -> tuple[DesignDocument, str]:
+        """What a target's link uploads instead of a design its rate could not hold."""
+        text = store.designs.document(BUNDLED_DESIGN_ID)
+        return parse_design(json.loads(text), f"design {BUNDLED_DESIGN_ID}"), BUNDLED_DESIGN_ID
+
     spec = settings.target_spec
     if spec.kind == "sim" and settings.loop_process:
         from afm.targets.loop_process import LoopProcessTarget
 
-        # the child checks the design at its rate when it is uploaded, and keeps its own if it refuses
-        return LoopProcessTarget(doc, design_id, sim_file=settings.sim_file, speed=settings.sim_speed)
+        # the link checks the design at the child's rate before it uploads it (and the child again)
+        return LoopProcessTarget(doc, design_id, sim_file=settings.sim_file, speed=settings.sim_speed, fallback=bundled)
     if spec.kind == "sim":
         from afm.simulation.config import load_sim_config
         from afm.targets.sim import SimTarget
@@ -178,13 +185,12 @@ def make_target(settings: Settings, store: Store):
         try:  # checked when it was loaded, but perhaps at another rate (another --sim-file)
             check_runs_at(doc, design_id, config.sample_rate_hz)
         except CommandRefused as exc:
-            store.log_event("design_refused", f"{exc}; the live loop starts with the bundled design instead")
-            design_id = BUNDLED_DESIGN_ID
-            doc = parse_design(json.loads(store.designs.document(design_id)), f"design {design_id}")
+            store.log_event("design_refused", f"{exc}; the live loop starts with design {BUNDLED_DESIGN_ID} instead")
+            doc, design_id = bundled()
         return SimTarget(doc, design_id, config, speed=settings.sim_speed)
     from afm.targets.remote import RemoteTarget
 
-    return RemoteTarget(spec.host, spec.port, doc, design_id)
+    return RemoteTarget(spec.host, spec.port, doc, design_id, fallback=bundled)
 
 
 def _ensure_bundled_design(store: Store) -> None:

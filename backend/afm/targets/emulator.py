@@ -59,7 +59,7 @@ from afm.simulation.discrete import DiscreteController
 from afm.simulation.engine import Simulator
 from afm.targets import wire
 from afm.targets.sim import SimTarget
-from afm.targets.target import TELEMETRY_COLUMNS, CommandRefused
+from afm.targets.target import TELEMETRY_COLUMNS, CommandRefused, check_runs_at
 from afm_shared.schemas import SWEEP_RECORDED_COLUMNS, DesignDocument
 
 log = logging.getLogger("afm.emulator")
@@ -597,7 +597,8 @@ class Emulator:
         installed = True
         # every simulator the loop builds for this design runs the uploaded controllers, PID and limits
         adapt = functools.partial(apply_upload, inst=inst)
-        if loop is None:
+        if loop is None:  # a loaded design is checked by load_design; the first one here, before a loop runs it
+            check_runs_at(inst.design, inst.design_id, self.config.sample_rate_hz)
             loop = SimTarget(
                 inst.design, inst.design_id, self.config, adapt=adapt, protocols=inst.protocols, speed=self.speed
             )

@@ -28,6 +28,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from afm.children import start_child
@@ -91,12 +92,22 @@ class LoopProcessTarget(RemoteTarget):
         Simulation settings of the child (``afm target-emulator --sim``).
     speed : float
         Its pace (``--sim-speed``).
+    fallback : callable, optional
+        The design to run instead of one the child's rate could not hold (:class:`RemoteTarget`).
     """
 
-    def __init__(self, design: DesignDocument, design_id: str, *, sim_file: Path | None = None, speed: float = 1.0):
+    def __init__(
+        self,
+        design: DesignDocument,
+        design_id: str,
+        *,
+        sim_file: Path | None = None,
+        speed: float = 1.0,
+        fallback: Callable[[], tuple[DesignDocument, str]] | None = None,
+    ):
         self._sim_file, self._speed = sim_file, speed
         self.child, host, port = start_emulator_child(sim_file, speed)
-        super().__init__(host, port, design, design_id)
+        super().__init__(host, port, design, design_id, fallback=fallback)
         self._keeper: threading.Thread | None = None
 
     def start(self) -> None:

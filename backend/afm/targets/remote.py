@@ -254,6 +254,11 @@ class RemoteTarget(EventSource):
         Samples of the telemetry ring.
     probe : ProbeParams, optional
         Where the uploaded crash and abort limits come from (default: the bundled probe file).
+    fallback : callable, optional
+        The design (and its id) to upload instead when ``design`` could not run at the target's rate
+        (:func:`check_runs_at`, at each handshake), e.g. the bundled one; called only then. Without one, or
+        when it could not run either, nothing is uploaded: a target that runs a loop keeps it, one that runs
+        none holds its tip retracted and the link retries.
     """
 
     kind = "tcp"
@@ -269,8 +274,11 @@ class RemoteTarget(EventSource):
         link_timeout_s: float = wire.LINK_TIMEOUT_S,
         ring_capacity: int = 1 << 19,
         probe: ProbeParams | None = None,
+        fallback: Callable[[], tuple[DesignDocument, str]] | None = None,
     ):
         self._host, self._port = host, port
+        self._fallback = fallback
+        self._runs_at: set[tuple[str, float]] = set()  # (design id, rate) pairs check_runs_at passed
         self.address = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
         self.design, self.design_id = design, design_id
         self.heartbeat_s, self.link_timeout_s = heartbeat_s, link_timeout_s
@@ -430,7 +438,7 @@ class RemoteTarget(EventSource):
         Refused here first when a controller would be unstable at the target's rate (:func:`check_runs_at`).
         """
         link = self._online_link()
-        check_runs_at(design, design_id, link.hello.sample_rate_hz)
+        self._check_runs_at(design, design_id, link.hello.sample_rate_hz)
         template = self._template(design, design_id, link.hello.sample_rate_hz)
         build = lambda i: template.model_copy(update={"id": i, "mode": "install"})  # noqa: E731
         r = self._command(build, "upload", UPLOAD_TIMEOUT_S)
@@ -513,18 +521,58 @@ class RemoteTarget(EventSource):
         rate = link.hello.sample_rate_hz
         with self._lock:
             self._stats = LoopStats(rate, self._stats.deadline_misses, self._stats.worst_lateness_s, 0)
-        template = self._template(self.design, self.design_id, rate)
-        try:
-            _, fut = link.request(lambda i: template.model_copy(update={"id": i, "mode": "sync"}))
-        except TargetOffline as exc:
-            return str(exc)
-        fut.add_done_callback(lambda f: self._synced(link, f))
+        refusal = self._runnable_design(rate)
+        if refusal is None:
+            template = self._template(self.design, self.design_id, rate)
+            try:
+                _, fut = link.request(lambda i: template.model_copy(update={"id": i, "mode": "sync"}))
+            except TargetOffline as exc:
+                return str(exc)
+            fut.add_done_callback(lambda f: self._synced(link, f))
+        elif link.hello.design_id is None:  # nothing runs there, and nothing may: it holds the tip retracted
+            return f"nothing uploaded: {refusal}"
+        else:
+            log.warning("design %s not uploaded: %s", self.design_id, refusal)
+            link.sync_note = f"the target kept its loop: {refusal}"
+            link.upload_answered = True
         for p in link.early:
             self._dispatch(link, p)
         reason = link.receive(
             lambda p: self._dispatch(link, p), on_idle=lambda now: self._idle_exit(link, now), stop=self._stop
         )
         return reason or link.reason or "the backend stopped"
+
+    def _runnable_design(self, rate: float) -> str | None:
+        """Make sure the design to upload runs at the target's ``rate``; if none can, why (link thread).
+
+        The design a service starts with was checked when it was loaded, but perhaps at another target's
+        rate. One this target could not hold is replaced by the fallback, with a ``design_refused`` event.
+        """
+        try:
+            self._check_runs_at(self.design, self.design_id, rate)
+            return None
+        except CommandRefused as exc:
+            refusal = str(exc)
+        if self._fallback is None:
+            return refusal
+        design, design_id = self._fallback()
+        if design_id == self.design_id:
+            return refusal
+        try:
+            self._check_runs_at(design, design_id, rate)
+        except CommandRefused as exc:
+            return f"{refusal}; nor can design {design_id}: {exc}"
+        message = f"{refusal}; the live loop starts with design {design_id} instead"
+        log.warning("%s", message)
+        self._emit("design_refused", message, {"design_id": self.design_id, "instead": design_id})
+        self.design, self.design_id = design, design_id  # not online yet: no command reads them meanwhile
+        return None
+
+    def _check_runs_at(self, design: DesignDocument, design_id: str, rate: float) -> None:
+        """:func:`check_runs_at`, once per design and rate (a reconnection does not pay it again)."""
+        if (design_id, rate) not in self._runs_at:
+            check_runs_at(design, design_id, rate)
+            self._runs_at.add((design_id, rate))
 
     def _idle_exit(self, link: _Link, now: float) -> str | None:
         """Why a quiet link is dropped: a silent target, a send that stalls, an upload never answered."""

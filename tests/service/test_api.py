@@ -200,6 +200,11 @@ INVALID_BODIES = {
         "body.spec.actuator_name",
         "Input should be 'slc1720'",
     ),
+    "true for a number": (
+        _with(small_spec(), ("c1", "specs", "overshoot_max_pct"), True),  # would have asked for 1 %
+        "body.spec.c1.specs.overshoot_max_pct",
+        "a number is expected, not true or false",
+    ),
     "not an object": ([1, 2], "body", "valid dictionary"),
     "not json": ("{preset: paper", "body.1", "JSON decode error: Expecting property name enclosed in double quotes"),
 }

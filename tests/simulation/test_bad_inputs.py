@@ -117,6 +117,9 @@ def test_unknown_phases_are_refused(p2_raw):
             {"anchor": "detection_z", "offset": 1},
             r"when\.value\.anchored\.offset: Extra inputs are not permitted$",
         ),
+        # true is no number (pydantic would take it for 1 rad/s, 1 visit)
+        (("phases", 1, "reference", "omega_rad_s"), True, r"omega_rad_s: a number is expected, not true or false$"),
+        (("phases", 0, "max_visits"), True, r"max_visits: a number is expected"),
     ],
 )
 def test_a_bad_protocol_parameter_is_named(p2_raw, path, value, named):
@@ -138,6 +141,11 @@ def test_bad_ramps_and_force_phases_are_refused(p2_raw):
         parse_plan(_mutated(p2_raw, ("phases", 2), force))
     with pytest.raises(PlanError, match="needs setpoint_hz"):
         parse_plan(_mutated(p2_raw, ("phases", 2), {**force, "setpoint_hz": None}))
+    # one complaint, in the user's words: not one per form of the union, nor true taken for +1 Hz
+    with pytest.raises(PlanError, match=r"setpoint_hz: a value in Hz or 'current', not 'curent'$"):
+        parse_plan(_mutated(p2_raw, ("phases", 2), {**force, "setpoint_hz": "curent"}))
+    with pytest.raises(PlanError, match=r"setpoint_hz: a number is expected, not true or false$"):
+        parse_plan(_mutated(p2_raw, ("phases", 2), {**force, "setpoint_hz": True}))
     with pytest.raises(PlanError, match="takes its reference from the PID"):
         parse_plan(_mutated(p2_raw, ("phases", 2), {**force, "setpoint_hz": -0.2, "reference": good}))
 
@@ -197,6 +205,7 @@ def sim_raw():
         (("seed",), -1, "seed"),
         (("format",), "afm-sim/2", "format"),
         (("saturation", "on"), True, "saturation.on"),
+        (("sensor_noise", "rms_m"), True, "sensor_noise.rms_m: a number is expected, not true or false"),
         (("extra",), 1, "extra"),
     ],
 )

@@ -28,10 +28,11 @@ from pathlib import Path
 from typing import Annotated, Literal, get_args
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, field_validator, model_validator
+from pydantic import ConfigDict, Discriminator, Field, Tag, field_validator, model_validator
 
 from afm.documents import read_json, validate_document
 from afm.errors import AFMError
+from afm_shared.schemas.inputs import InputModel
 
 PROTOCOL_FORMAT = "afm-protocol/1"
 Signal = Literal[
@@ -64,7 +65,7 @@ class PlanError(AFMError):
     """A protocol that cannot run as written."""
 
 
-class _Strict(BaseModel):
+class _Strict(InputModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
@@ -160,7 +161,7 @@ class Action(_Strict):
 
     action: Literal["coarse_step", "tune_pid", "zero_delta_f"]
     direction: Literal[-1, 1] = 1
-    from_phases: list[str] = []
+    from_phases: list[str] = Field(default_factory=list)
 
 
 class Excitation(_Strict):
@@ -226,7 +227,7 @@ class Phase(_Strict):
     setpoint_hz: float | Literal["current"] | None = Field(
         default=None, description="force control only: Delta-f setpoint, or the value at entry"
     )
-    actions: list[Action] = []
+    actions: list[Action] = Field(default_factory=list)
     exits: list[ExitRule] = Field(default=[], max_length=16)
     record: bool = Field(default=False, description="keep this phase's samples as characterisation data")
     max_visits: int = Field(default=100000, ge=1)
@@ -234,6 +235,14 @@ class Phase(_Strict):
     excitation: Excitation | None = Field(
         default=None, description="identification: a voltage excitation added to the online controller's output"
     )
+
+    @field_validator("setpoint_hz", mode="before")
+    @classmethod
+    def _setpoint_form(cls, v: object) -> object:
+        # one complaint for a misspelt word (the union would give one per form, in pydantic's names)
+        if isinstance(v, str) and v != "current":
+            raise ValueError(f"a value in Hz or 'current', not {v!r}")
+        return v
 
     @model_validator(mode="after")
     def _check(self) -> Phase:

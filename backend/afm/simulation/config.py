@@ -14,15 +14,16 @@ from importlib import resources
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import ConfigDict, Field, model_validator
 
 from afm.documents import read_json, validate_document
 from afm.errors import ModelFileError
+from afm_shared.schemas.inputs import InputModel
 
 SIM_FORMAT = "afm-sim/1"
 
 
-class _Strict(BaseModel):
+class _Strict(InputModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 

@@ -137,10 +137,11 @@ from typing import Literal
 
 import numba
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import ConfigDict, Field, model_validator
 
 from afm.documents import read_json, validate_document
 from afm.errors import ModelFileError
+from afm_shared.schemas.inputs import InputModel
 
 PROBE_FORMAT = "afm-probe/1"
 
@@ -168,7 +169,7 @@ _CHUNK = 4096
 _MAX_TABLE_POINTS = 5_000_000
 
 
-class ProbeParams(BaseModel):
+class ProbeParams(InputModel):
     """Validated content of an ``afm-probe/1`` file: every physical parameter of the probe chain.
 
     Oscillator

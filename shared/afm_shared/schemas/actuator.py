@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import math
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import ConfigDict, Field, model_validator
+
+from .inputs import InputModel
 
 ACTUATOR_FORMAT = "afm-actuator/1"
 #: models of the grid (actuators x gains x delays) at most: the paper's is 90; every candidate of a
@@ -27,7 +29,7 @@ MAX_STATIC_GAIN_M_PER_V = 1e-5
 MAX_DELAY_S = 0.1
 
 
-class _Strict(BaseModel):
+class _Strict(InputModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 

@@ -21,9 +21,10 @@ from __future__ import annotations
 import math
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, field_validator, model_validator
+from pydantic import ConfigDict, Discriminator, Field, Tag, field_validator, model_validator
 
 from .actuator import MAX_DELAY_S, MAX_FUNDAMENTAL_HZ, MAX_STATIC_GAIN_M_PER_V
+from .inputs import InputModel
 
 SPEC_FORMAT = "afm-design-spec/1"
 
@@ -43,7 +44,7 @@ MAX_ANALYSIS_STEPS = 20000
 MAX_POLE_RAD_S = 1e9
 
 
-class _Strict(BaseModel):
+class _Strict(InputModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 

@@ -13,6 +13,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from .inputs import InputModel
+
 ControllerName = Literal["c1", "c2", "force", "none"]
 SelectorPosition = Literal["controller2", "force"]
 LoopMode = Literal[
@@ -42,7 +44,7 @@ def _finite(name: str, v: float) -> float:
     return v
 
 
-class SelectorRequest(_Msg):
+class SelectorRequest(_Msg, InputModel):
     """Paper Fig. 20a selector: controller 2 (position 2) or force control (position 1)."""
 
     position: SelectorPosition
@@ -55,7 +57,7 @@ SETPOINT_MIN_HZ = -0.4
 SETPOINT_MAX_HZ = -0.1
 
 
-class ForceSetpointRequest(_Msg):
+class ForceSetpointRequest(_Msg, InputModel):
     """Delta-f setpoint of the force controller, Hz (negative: attractive region).
 
     The schema bounds are the shipped probe's safe range; a loop running
@@ -74,17 +76,17 @@ class ForceSetpointRequest(_Msg):
         return _finite("delta_f_hz", v)
 
 
-class LoadDesignRequest(_Msg):
+class LoadDesignRequest(_Msg, InputModel):
     design_id: str = Field(min_length=1, max_length=64)
 
 
-class LandRequest(_Msg):
+class LandRequest(_Msg, InputModel):
     """Run the landing (Protocol II, or Protocol III steps 1-2 with the coarse approach)."""
 
     protocol: Literal["protocol-ii", "protocol-iii"] = "protocol-iii"
 
 
-class RetractRequest(_Msg):
+class RetractRequest(_Msg, InputModel):
     """What a client should send with a retract: nothing at all is fine too.
 
     The service never refuses a retract for its body: a reason that is not a

@@ -8,6 +8,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from .design_spec import DesignSpec
+from .inputs import InputModel
 
 #: the bundled design presets (``afm/data/presets/<name>.json``; a test keeps the two lists equal)
 PresetName = Literal["paper"]
@@ -83,7 +84,7 @@ class ServiceDesignSpec(DesignSpec):
         return None
 
 
-class DesignRequest(_Msg):
+class DesignRequest(_Msg, InputModel):
     """``POST /api/designs``: a bundled preset by name, or a full spec."""
 
     preset: PresetName | None = Field(default=None, description="a bundled spec by name")
@@ -122,7 +123,7 @@ class DesignSummary(_Msg):
     summary: list[str]
 
 
-class SweepRequest(_Msg):
+class SweepRequest(_Msg, InputModel):
     """A force-distance characterisation sweep (controller 2, sine reference).
 
     The size of the sine is given either as its amplitude ``amplitude_m``
@@ -284,7 +285,7 @@ class ValidationErrorResponse(_Msg):
 IdentificationStateName = Literal["idle", "running", "done", "failed"]
 
 
-class IdentificationRequest(_Msg):
+class IdentificationRequest(_Msg, InputModel):
     """``POST /api/identification``: run the identification experiments on the instrument and fit their records."""
 
     stage: str = Field(

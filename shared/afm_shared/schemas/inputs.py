@@ -1,0 +1,84 @@
+"""What every schema of a user's or a file's input shares: ``true`` and ``false`` are not numbers.
+
+pydantic's lax mode takes a boolean for a ``float`` or ``int`` field (``True`` is 1):
+``{"omega_rad_s": true}`` would have run a sweep at 1 rad/s, ``"setpoint_hz": true``
+put a plan's force setpoint at +1 Hz and ``"overshoot_max_pct": true`` asked a
+design for 1 % overshoot, each without a word. Strict mode would refuse them, but
+also the JSON list a tuple field is read from. :class:`InputModel` refuses a
+boolean (or a list holding one) only where the field takes a number and no
+boolean, and says so at the field's location.
+
+>>> from pydantic import ValidationError
+>>> class Sweep(InputModel):
+...     omega_rad_s: float
+...     record: bool = False
+>>> Sweep(omega_rad_s=5, record=True).omega_rad_s
+5.0
+>>> try:
+...     Sweep(omega_rad_s=True)
+... except ValidationError as exc:
+...     print(exc.errors()[0]["loc"], exc.errors()[0]["msg"])
+('omega_rad_s',) Value error, a number is expected, not true or false
+"""
+
+from __future__ import annotations
+
+import functools
+import types
+import typing
+from dataclasses import dataclass
+from typing import Annotated, Any, Literal, Union
+
+from pydantic import BaseModel, ValidationInfo, field_validator
+
+_NUMBER_TYPES = (float, int)
+
+
+class InputModel(BaseModel):
+    """Base of the schemas users and files write: a boolean is refused where a number is expected."""
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_boolean_for_a_number(cls, value: Any, info: ValidationInfo) -> Any:
+        takes = _takes_numbers(cls, info.field_name)
+        if isinstance(value, bool) and takes.value:
+            raise ValueError("a number is expected, not true or false")
+        if isinstance(value, list | tuple) and takes.items:
+            for i, x in enumerate(value):
+                if isinstance(x, bool):
+                    raise ValueError(f"item {i}: a number is expected, not true or false")
+        return value
+
+
+@dataclass(frozen=True)
+class _Takes:
+    value: bool  # the field's value may be a number, and not a boolean
+    items: bool  # it may be a list or tuple of plain numbers
+
+
+@functools.cache
+def _takes_numbers(cls: type[BaseModel], field_name: str | None) -> _Takes:
+    field = cls.model_fields.get(field_name or "")
+    if field is None:
+        return _Takes(False, False)
+    forms = _forms(field.annotation)
+    value = any(f in _NUMBER_TYPES for f in forms) and not any(f is bool or f is Any for f in forms)
+    items = any(
+        typing.get_origin(f) in (list, tuple)
+        and all(a in _NUMBER_TYPES or a is Ellipsis for a in typing.get_args(f))
+        and typing.get_args(f)
+        for f in forms
+    )
+    return _Takes(value, items)
+
+
+def _forms(tp: Any) -> list[Any]:
+    """The alternatives of a type annotation: a union's members, ``Annotated`` unwrapped, a literal's values."""
+    origin = typing.get_origin(tp)
+    if origin is Annotated:
+        return _forms(typing.get_args(tp)[0])
+    if origin in (Union, types.UnionType):
+        return [f for a in typing.get_args(tp) for f in _forms(a)]
+    if origin is Literal:
+        return [bool if isinstance(a, bool) else type(a) for a in typing.get_args(tp)]
+    return [tp]

@@ -150,6 +150,23 @@ def test_bad_ramps_and_force_phases_are_refused(p2_raw):
         parse_plan(_mutated(p2_raw, ("phases", 2), {**force, "setpoint_hz": -0.2, "reference": good}))
 
 
+@pytest.mark.parametrize("setpoint_hz", [-3.0, -0.45, 0.0, 1.0])
+def test_a_force_setpoint_outside_the_probes_safe_range_is_refused_before_anything_runs(
+    paper_design, sim_default, setpoint_hz
+):
+    """Protocol III's force phase at a setpoint the loop would refuse an operator (-0.4..-0.1 Hz, the probe file)."""
+    raw = load_plan("protocol-iii").model_dump(mode="json")
+    force = next(i for i, p in enumerate(raw["phases"]) if p["controller"] == "force")
+    p = parse_plan(_mutated(raw, ("phases", force, "setpoint_hz"), setpoint_hz))
+    message = rf"phase 'force': force setpoint {setpoint_hz:g} Hz is outside the probe's safe range -0\.4\.\.-0\.1 Hz"
+    sim = Simulator(paper_design, config=sim_default)
+    with pytest.raises(PlanError, match=message):
+        Supervisor(sim, p)
+    assert sim.time_s == 0.0
+    with pytest.raises(PlanError, match=message):
+        run_plan(paper_design, p, None, sim_default)
+
+
 @pytest.mark.parametrize(
     "reference",
     [

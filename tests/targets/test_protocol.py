@@ -18,6 +18,7 @@ import pytest
 from pydantic import ValidationError
 
 from afm.design import load_design
+from afm.plans.plan import preset_plan_documents
 from afm.simulation.engine import Simulator
 from afm.targets.remote import build_upload
 from afm.targets.target import TELEMETRY_COLUMNS
@@ -275,6 +276,10 @@ def test_before_any_upload_the_tip_is_held_retracted(emu, raw_clients, design):
     # built before connecting: discretising takes a while on a loaded machine, and a connection that stays silent
     # past the target's watchdog (0.5 s) is dropped (a fresh-clone run lost its link so, with a broken pipe)
     wrong_rate = build_upload(design, "paper-default", 40000.0)
+    protocols = preset_plan_documents()
+    force = next(p for p in protocols["protocol-iii"]["phases"] if p["controller"] == "force")
+    force["setpoint_hz"] = -3.0  # three times the crash limit
+    deep_force = build_upload(design, "paper-default", 50000.0, protocols=protocols)
     c = raw_clients(emu.port)
     r = c.request(lambda i: Land(id=i))
     assert r["type"] == "refused" and "no design uploaded" in r["message"]
@@ -285,6 +290,9 @@ def test_before_any_upload_the_tip_is_held_retracted(emu, raw_clients, design):
     # an upload discretised at another rate than the hello's is refused, naming both rates
     r = c.request(lambda i: wrong_rate.model_copy(update={"id": i}))
     assert r["type"] == "refused" and "40000 Hz" in r["message"] and "50000 Hz" in r["message"]
+    # so is one whose protocol would regulate the force beyond the probe's safe range
+    r = c.request(lambda i: deep_force.model_copy(update={"id": i}))
+    assert r["type"] == "refused" and "force setpoint -3 Hz is outside the probe's safe range" in r["message"], r
     assert not any(m["type"] in ("state", "telemetry") for m in c.seen)  # no loop, nothing streamed
 
 

@@ -321,6 +321,21 @@ class Plan(_Strict):
                         f"0..{fine_travel_m * 1e9:.0f} nm"
                     )
 
+    def check_setpoints(self, setpoint_range_hz: tuple[float, float]) -> None:
+        """Refuse a force-control setpoint outside the probe's safe range before anything runs.
+
+        The range is the one the loop holds an operator's setpoint to
+        (``ProbeParams.setpoint_range_hz``): deeper, the crash guard would hold
+        the tip back or retract it; shallower, there is no force to regulate.
+        """
+        lo, hi = setpoint_range_hz
+        for p in self.phases:
+            if isinstance(p.setpoint_hz, float) and not lo <= p.setpoint_hz <= hi:
+                raise PlanError(
+                    f"phase {p.name!r}: force setpoint {p.setpoint_hz:g} Hz is outside the probe's safe range "
+                    f"{lo:g}..{hi:g} Hz (its contact threshold to its detection level)"
+                )
+
     def phase(self, name: str) -> Phase:
         for p in self.phases:
             if p.name == name:

@@ -158,6 +158,7 @@ class Supervisor:
             self.phases.setdefault(p.name, p)
         self.phase_names = list(self.phases)
         protocol.check_travel(sim.fine_travel)  # refused before anything runs
+        protocol.check_setpoints(sim.probe.setpoint_range_hz)
         for p in protocol.phases:
             if p.excitation is not None:
                 p.excitation.check_rate(sim.dt)

@@ -57,6 +57,7 @@ from afm.realtime import request_real_time
 from afm.simulation.config import SimConfig
 from afm.simulation.discrete import DiscreteController
 from afm.simulation.engine import Simulator
+from afm.simulation.probe import load_probe
 from afm.targets import wire
 from afm.targets.sim import SimTarget
 from afm.targets.target import TELEMETRY_COLUMNS, CommandRefused, check_runs_at
@@ -102,14 +103,17 @@ class Installed:
     digest: str
 
 
-def prepare_upload(upload: wire.Upload, sample_rate_hz: float) -> Installed:
+def prepare_upload(upload: wire.Upload, sample_rate_hz: float, setpoint_range_hz: tuple[float, float]) -> Installed:
     """Check an upload against this target before the loop is touched.
+
+    ``setpoint_range_hz``: the force setpoints this target's probe allows (a protocol's force phase must keep to it).
 
     Raises
     ------
     CommandRefused
         Discretised at another rate, an unreadable design, or a protocol that
-        cannot run (unknown phases, references outside the fine travel...).
+        cannot run (unknown phases, references outside the fine travel, a force
+        setpoint outside the probe's safe range...).
     """
     if abs(upload.sample_rate_hz - sample_rate_hz) > 1e-9 * sample_rate_hz:
         raise CommandRefused(
@@ -127,6 +131,7 @@ def prepare_upload(upload: wire.Upload, sample_rate_hz: float) -> Installed:
         try:
             p = parse_plan(raw, f"uploaded protocol {name!r}")
             p.check_travel(upload.safety.fine_travel_m)
+            p.check_setpoints(setpoint_range_hz)
         except PlanError as exc:
             raise CommandRefused(str(exc)) from None
         protocols[name] = p
@@ -590,7 +595,7 @@ class Emulator:
         raise CommandRefused(f"command {getattr(msg, 'type', '?')!r} is not supported by this target")
 
     def _upload(self, msg: wire.Upload) -> dict:
-        inst = prepare_upload(msg, self.config.sample_rate_hz)
+        inst = prepare_upload(msg, self.config.sample_rate_hz, load_probe(self.config.probe.file).setpoint_range_hz)
         if self._warm is not None:
             self._warm.join()
         loop = self.loop

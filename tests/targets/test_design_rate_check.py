@@ -79,7 +79,8 @@ def test_a_loop_process_started_with_it_runs_the_fallback_and_says_why():
     """A service starting with it stored as the loop's design (loaded at another rate): the bundled one runs."""
     events: list[dict] = []
     target = LoopProcessTarget(wrong_sign_design(), "wrong-sign", fallback=lambda: (load_design(), "paper-default"))
-    target.subscribe(events.append)
+    # what the state names when the refusal is told (offline still: the fallback is not uploaded yet)
+    target.subscribe(lambda e: events.append({**e, "state": target.state()}))
     try:
         target.start()
         _wait("the loop process online", lambda: target.online)
@@ -88,6 +89,7 @@ def test_a_loop_process_started_with_it_runs_the_fallback_and_says_why():
         (refused,) = [e for e in events if e["kind"] == "design_refused"]
         assert re.match(WRONG_SIGN_REFUSAL, refused["message"])
         assert refused["message"].endswith("the live loop starts with design paper-default instead")
+        assert (refused["state"].mode, refused["state"].design_id) == ("offline", "paper-default")
     finally:
         target.stop()
 

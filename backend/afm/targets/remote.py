@@ -562,10 +562,14 @@ class RemoteTarget(EventSource):
             self._check_runs_at(design, design_id, rate)
         except CommandRefused as exc:
             return f"{refusal}; nor can design {design_id}: {exc}"
+        refused_id = self.design_id
+        self.design, self.design_id = design, design_id  # not online yet: no command reads them meanwhile
+        with self._lock:
+            if self._snapshot.mode == "offline":  # no state received yet: the one shown names what will run
+                self._snapshot = self._offline_state()
         message = f"{refusal}; the live loop starts with design {design_id} instead"
         log.warning("%s", message)
-        self._emit("design_refused", message, {"design_id": self.design_id, "instead": design_id})
-        self.design, self.design_id = design, design_id  # not online yet: no command reads them meanwhile
+        self._emit("design_refused", message, {"design_id": refused_id, "instead": design_id})
         return None
 
     def _check_runs_at(self, design: DesignDocument, design_id: str, rate: float) -> None:

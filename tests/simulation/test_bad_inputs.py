@@ -254,6 +254,7 @@ def test_unreadable_simulation_settings_are_refused(tmp_path):
         (lambda d: d["c1"].update(Bcu=[[1.0]]), "Bcu must be 5x1"),
         (lambda d: d.pop("force_pid"), "force_pid"),
         (lambda d: d.update(format="afm-design/0"), "format"),
+        (lambda d: d["c1"].update(order=True), "c1.order: a number is expected, not true or false"),
     ],
 )
 def test_a_design_file_of_the_wrong_shape_is_refused(tmp_path, paper_design, change, message):

@@ -11,10 +11,11 @@ from __future__ import annotations
 
 import math
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import ConfigDict, Field, model_validator
 
 from .actuator import ActuatorFile
 from .design_spec import DesignSpec
+from .inputs import InputModel
 
 DESIGN_FORMAT = "afm-design/1"
 
@@ -22,7 +23,7 @@ Matrix = list[list[float]]
 ComplexPair = tuple[float, float]
 
 
-class _Doc(BaseModel):
+class _Doc(InputModel):
     model_config = ConfigDict(extra="forbid")
 
 
@@ -113,7 +114,7 @@ class GainSolutionDoc(_Doc):
     cond_scaled: float
     residual: float
     k_norm: float
-    dropped: list[str] = []
+    dropped: list[str] = Field(default_factory=list)
 
 
 class IterationDoc(_Doc):
@@ -145,16 +146,16 @@ class ControllerDoc(_Doc):
     Bcr: Matrix
     Cc: Matrix
     Dcy: Matrix
-    Dcr: Matrix = [[0.0]]
+    Dcr: Matrix = Field(default_factory=lambda: [[0.0]])
     Bcu: Matrix | None = Field(
         default=None,
         description="input of the applied voltage in the observer form (anti-windup); None: not observer-based",
     )
     nominal: GridModelDoc | None = Field(default=None, description="model of the first synthesis")
-    assigned: list[AssignmentDoc] = []
-    observers: list[AssignmentDoc] = []
+    assigned: list[AssignmentDoc] = Field(default_factory=list)
+    observers: list[AssignmentDoc] = Field(default_factory=list)
     gain_solution: GainSolutionDoc | None = None
-    history: list[IterationDoc] = []
+    history: list[IterationDoc] = Field(default_factory=list)
     meets_specs: bool
     report: str
     analysis: list[ModelMetricsDoc]

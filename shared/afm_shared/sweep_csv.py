@@ -15,7 +15,10 @@ numpy only: the UI does not depend on the backend.
 from __future__ import annotations
 
 import io
+import json
+import os
 from collections.abc import Mapping
+from pathlib import Path
 
 import numpy as np
 
@@ -47,8 +50,12 @@ class SweepCSVError(ValueError):
 def sweep_csv_head(metadata: Mapping[str, object]) -> str:
     """The CSV's title, units and ``# key: value`` metadata lines and its column header.
 
-    >>> print(sweep_csv_head({"sweep_id": "sw-1"}).splitlines()[2])
-    # sweep_id: sw-1
+    A value other than a one-line string is written as JSON (``null``, ``false``, an object), so that any
+    reader can parse it, not only Python; a string holding a line break is quoted, so that it cannot start
+    a line of its own.
+
+    >>> sweep_csv_head({"sweep_id": "sw-1", "center_m": None, "model": {"k": 1}}).splitlines()[2:5]
+    ['# sweep_id: sw-1', '# center_m: null', '# model: {"k": 1}']
     """
     out = io.StringIO()
     out.write(f"# afm approach/retract curve (format {SWEEP_CSV_FORMAT})\n")
@@ -57,7 +64,8 @@ def sweep_csv_head(metadata: Mapping[str, object]) -> str:
         "branch approach|retract; cycle index\n"
     )
     for k, v in metadata.items():
-        out.write(f"# {k}: {v}\n")
+        one_line = isinstance(v, str) and v.isprintable()
+        out.write(f"# {k}: {v if one_line else json.dumps(v, default=str)}\n")
     out.write(",".join(SWEEP_CSV_COLUMNS) + "\n")
     return out.getvalue()
 
@@ -84,13 +92,18 @@ def write_sweep_csv(columns: Mapping[str, np.ndarray], metadata: Mapping[str, ob
     return sweep_csv_head(metadata) + sweep_csv_rows(columns)
 
 
-def read_sweep_csv(text: str) -> tuple[dict[str, str], dict[str, np.ndarray]]:
+def read_sweep_csv(text: str | os.PathLike) -> tuple[dict[str, str], dict[str, np.ndarray]]:
     """The metadata and the columns of an approach/retract CSV.
+
+    Parameters
+    ----------
+    text : str or path-like
+        The file's text (what ``GET /api/sweeps/{id}.csv`` answers), or the path of a file (a ``Path``).
 
     Returns
     -------
     metadata : dict of str
-        The ``# key: value`` lines, values as written.
+        The ``# key: value`` lines, values as written (a value other than a one-line string is JSON).
     columns : dict of ndarray
         Every column of :data:`SWEEP_CSV_COLUMNS`, in that order: floats, and
         ``branch`` (:data:`APPROACH`, :data:`RETRACT`) and ``cycle`` as integers.
@@ -108,6 +121,8 @@ def read_sweep_csv(text: str) -> tuple[dict[str, str], dict[str, np.ndarray]]:
     >>> meta["omega_rad_s"], back["branch"].tolist()
     ('5.0', [0])
     """
+    if isinstance(text, os.PathLike):
+        text = Path(text).read_text()
     meta: dict[str, str] = {}
     lines = text.splitlines()
     for ln in lines:
@@ -116,6 +131,8 @@ def read_sweep_csv(text: str) -> tuple[dict[str, str], dict[str, np.ndarray]]:
             meta[k] = v
     body = [ln for ln in lines if ln and not ln.startswith("#")]
     if not body or body[0].split(",") != list(SWEEP_CSV_COLUMNS):
+        if len(lines) == 1 and Path(text).is_file():
+            raise SweepCSVError(f"{text!r} is a file name, not its text: pass Path({text!r})")
         raise SweepCSVError(f"not a sweep CSV: expected the header {','.join(SWEEP_CSV_COLUMNS)}")
     rows = [ln.split(",") for ln in body[1:]]
     if any(len(r) != len(SWEEP_CSV_COLUMNS) for r in rows):

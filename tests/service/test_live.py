@@ -221,6 +221,9 @@ def test_selector_to_force_control_and_back_is_bumpless(service, op, landed):
     time.sleep(3.0)  # the PID settles in ~0.3-1 s
     dfs = [op.get("/api/loop").json()["delta_f_hz"] for _ in range(20)]
     assert abs(sum(dfs) / len(dfs) + 0.2) < 0.05
+    # a sweep is controller 2's: the refusal names the remedy (the tip is landed already)
+    r = op.post("/api/sweeps", json={"omega_rad_s": 5.0, "amplitude_m": 2e-8, "cycles": 1})
+    assert r.status_code == 409 and r.json()["detail"].endswith("move the selector to controller 2"), r.text
     back = op.post("/api/loop/selector", json={"position": "controller2"}).json()
     assert back["to_controller"] == "c2" and back["jump_v"] < 0.1
     assert wait_loop(op, lambda s: s["mode"] == "in_contact_region", 5)["selector"] == "controller2"
@@ -270,7 +273,9 @@ def test_a_sweep_is_recorded_listed_and_downloaded_with_both_branches(service, o
     csv = op.get(f"/api/sweeps/{sid}.csv")
     assert csv.headers["content-type"].startswith("text/csv")
     meta, cols = read_sweep_csv(csv.text)
-    assert meta["design_id"] == "paper-default" and float(meta["omega_rad_s"]) == 5.0 and "model" in meta
+    assert meta["design_id"] == "paper-default" and float(meta["omega_rad_s"]) == 5.0
+    assert json.loads(meta["model"])["target"] == "simulator"  # JSON, not a Python repr
+    assert meta["center_m"] == "null"  # the request left it to the landing
     assert set(cols["branch"]) == {0, 1} and set(cols["cycle"]) == {0, 1}
     assert len(cols["time_s"]) == s["n_samples"]
 

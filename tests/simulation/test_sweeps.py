@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -131,6 +132,22 @@ def test_the_sweep_csv_round_trips(sweeps):
     for k in ("z_m", "z_ref_m", "delta_f_hz", "delta_f_detrended_hz"):
         assert np.allclose(cols[k], s["few"][k], rtol=1e-5, atol=1e-6 if "delta" in k else 1e-12)
     assert np.array_equal(cols["branch"], s["few"]["branch"]) and np.array_equal(cols["cycle"], s["few"]["cycle"])
+
+
+def test_the_sweep_csv_metadata_is_json_beyond_one_line_strings_and_a_path_reads_too(sweeps, tmp_path):
+    """What the service's files held before: ``model: {'target': 'tcp', ...}``, ``center_m: None``, Python's."""
+    few = sweeps[5.0]["few"]
+    meta = {"center_m": None, "touched": False, "model": {"target": "tcp", "rate_hz": 5e4}, "n": 3,
+            "message": "line one\n1.0,0,0,0,0,0,approach,0"}  # fmt: skip
+    text = write_sweep_csv(few, meta)
+    back, cols = read_sweep_csv(text)
+    assert {k: json.loads(back[k]) for k in meta} == meta
+    assert len(cols["time_s"]) == len(few["time_s"])  # the message's line break could not add a row
+    path = tmp_path / "curve.csv"
+    path.write_text(text)
+    assert read_sweep_csv(path)[0] == back
+    with pytest.raises(SweepCSVError, match=r"is a file name, not its text: pass Path\("):
+        read_sweep_csv(str(path))
 
 
 @pytest.mark.parametrize(

@@ -605,6 +605,7 @@ def run_sweep(sim, req: SweepRequest, threshold_z_m: float | None, detection_z_m
         if req.detrend
         else "none",
         "max_slope_hz_per_m": slopes.max_slope_hz_per_m,
+        "loop_area_hz_m": area,
         "touch_gap_m": touch,
         "min_true_gap_m": min_gap,
         "margin_m": min_gap - touch,

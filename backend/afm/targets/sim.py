@@ -429,8 +429,10 @@ class SimTarget(EventSource):
     def start_sweep(self, req: SweepRequest, sweep_id: str, sink: SweepSink) -> float:
         def go():
             if self.mode != "in_contact_region":
+                # the remedy the operator needs: under force control the tip is landed already
+                remedy = "move the selector to controller 2" if self.mode == "force_control" else "land first"
                 raise CommandRefused(
-                    f"a sweep needs the tip landed with controller 2 (now {self.mode.replace('_', ' ')}): land first"
+                    f"a sweep needs the tip landed with controller 2 (now {self.mode.replace('_', ' ')}): {remedy}"
                 )
             fine = self.design.actuator.limits.fine_travel_m
             try:

@@ -264,6 +264,27 @@ def test_a_design_the_loop_could_not_hold_is_refused_and_the_loop_keeps_its_own(
         )
 
 
+def test_a_design_widening_the_stages_limits_is_neither_loaded_nor_started_with(tmp_path):
+    from afm.design import dumps_design
+    from afm.service.routers.loop import LOOP_DESIGN_KEY
+    from afm.store import DesignMeta
+    from tests.targets.conftest import WIDE_LIMITS_REFUSAL, wide_limits_design
+
+    doc = wide_limits_design()
+    with serve_in_thread(tmp_path / "data", live_loop=True) as svc, svc.client("operator-1") as op:
+        svc.app.state.store.designs.add("wide", dumps_design(doc), DesignMeta.of(doc), "job")  # as a job would
+        wait_loop(op, lambda s: s.get("mode") == "retracted", 60)
+        r = op.post("/api/loop/design", json={"design_id": "wide"})
+        assert r.status_code == 409 and re.search(WIDE_LIMITS_REFUSAL, r.json()["detail"]), r.text
+        assert op.get("/api/loop").json()["limits"]["u_max_v"] == 100.0
+        svc.app.state.store.settings.set(LOOP_DESIGN_KEY, "wide")  # as if an older version had loaded it
+    with serve_in_thread(tmp_path / "data", live_loop=True) as svc, svc.client("reader") as c:
+        st = wait_loop(c, lambda s: s.get("target_online"), 60)
+        assert st["design_id"] == "paper-default" and st["limits"]["u_max_v"] == 100.0
+        (ev,) = c.get("/api/events", params={"kind": "design_refused"}).json()["events"]
+        assert re.search(WIDE_LIMITS_REFUSAL.removesuffix("$"), ev["message"]), ev
+
+
 def test_a_sweep_is_recorded_listed_and_downloaded_with_both_branches(service, op, recorded_sweep):
     sid, s = recorded_sweep
     rate = SweepRequest.model_fields["record_rate_hz"].default  # the request left it at the default

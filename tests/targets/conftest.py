@@ -50,6 +50,21 @@ def wrong_sign_design() -> DesignDocument:
     return doc.model_copy(update={"c1": doc.c1.model_copy(update=flipped)})
 
 
+def wide_limits_design() -> DesignDocument:
+    """The paper design with its actuator model's limits widened to +-1000 V and 1 mm of fine travel, as an inline
+    ``actuator_model`` of a design request can make it: the stage's are 0..100 V and 1.5 um."""
+    doc = load_design()
+    limits = doc.actuator.limits.model_copy(update={"u_min_v": -1000.0, "u_max_v": 1000.0, "fine_travel_m": 1e-3})
+    return doc.model_copy(update={"actuator": doc.actuator.model_copy(update={"limits": limits})})
+
+
+#: how a target refuses :func:`wide_limits_design`
+WIDE_LIMITS_REFUSAL = (
+    r"would let the loop drive the stage beyond its limits: u_min_v -1000 V below the instrument's 0 V; "
+    r"u_max_v 1000 V above the instrument's 100 V; fine_travel_m 0\.001 m beyond the instrument's 1\.5e-06 m$"
+)
+
+
 def clean_env() -> dict[str, str]:
     """The environment without AFM_* settings a developer may have exported."""
     return {k: v for k, v in os.environ.items() if not k.startswith("AFM_")}

@@ -22,7 +22,7 @@ from afm.targets.loop_process import LoopProcessTarget
 from afm.targets.sim import SimTarget
 from afm.targets.target import CommandRefused, check_runs_at
 from tests.service.conftest import SIM_SPEED
-from tests.targets.conftest import WRONG_SIGN_REFUSAL, wrong_sign_design
+from tests.targets.conftest import WIDE_LIMITS_REFUSAL, WRONG_SIGN_REFUSAL, wide_limits_design, wrong_sign_design
 
 
 def test_the_check_refuses_an_unstable_controller_at_every_rate_and_passes_the_paper_design():
@@ -114,5 +114,29 @@ def test_the_emulator_refuses_it_as_its_first_design_when_the_services_check_is_
         reason = _wait("the link saying why", lambda: target.last_error)
         assert re.match("the target refused the design wrong-sign: " + WRONG_SIGN_REFUSAL, reason), reason
         assert not target.online and target.child.poll() is None
+    finally:
+        target.stop()
+
+
+def test_a_design_whose_model_widens_the_stages_limits_is_refused_by_the_simulated_target():
+    """An inline actuator model with +-1000 V and 1 mm: the loop would have clipped and tripped there, not at the
+    stage's 0..100 V and 1.5 um (an attacker's design job, then a load, set the live loop's limits so)."""
+    target = SimTarget(load_design(), "paper-default", speed=SIM_SPEED)
+    with pytest.raises(CommandRefused, match="design wide: its actuator model " + WIDE_LIMITS_REFUSAL):
+        target.load_design(wide_limits_design(), "wide")
+    lim = target.state().limits
+    assert (target.state().design_id, lim.u_min_v, lim.u_max_v, lim.fine_travel_m) == ("paper-default", 0, 100, 1.5e-6)
+
+
+def test_the_emulator_refuses_an_upload_whose_safety_limits_widen_its_stages():
+    """The service cannot know a board's stage: the target refuses (here the emulator, in the loop process)."""
+    target = LoopProcessTarget(load_design(), "paper-default")
+    try:
+        target.start()
+        _wait("the loop process online", lambda: target.online)
+        with pytest.raises(CommandRefused, match="design wide: the upload's safety limits " + WIDE_LIMITS_REFUSAL):
+            target.load_design(wide_limits_design(), "wide")
+        st = target.state()
+        assert (st.design_id, st.limits.u_max_v, st.limits.fine_travel_m) == ("paper-default", 100, 1.5e-6)
     finally:
         target.stop()

@@ -43,7 +43,7 @@ from afm.service.routers.loop import LOOP_DESIGN_KEY
 from afm.service.security import Lease, install_log_scrubber, prepare_data_folder, resolve_operator_token
 from afm.service.settings import Settings
 from afm.store import BUNDLED_DESIGN_ID, DesignMeta, Store, UnknownIdError
-from afm.targets.target import CommandRefused, TargetOffline, check_runs_at
+from afm.targets.target import CommandRefused, TargetOffline, check_runs_at, check_within_limits
 from afm_shared.schemas import DesignDocument
 
 DESCRIPTION = """Control service of the AFM robust hybrid controller.
@@ -178,11 +178,12 @@ def make_target(settings: Settings, store: Store):
         # the link checks the design at the child's rate before it uploads it (and the child again)
         return LoopProcessTarget(doc, design_id, sim_file=settings.sim_file, speed=settings.sim_speed, fallback=bundled)
     if spec.kind == "sim":
-        from afm.simulation.config import load_sim_config
+        from afm.simulation.config import load_sim_config, stage_limits
         from afm.targets.sim import SimTarget
 
         config = load_sim_config(settings.sim_file)
-        try:  # checked when it was loaded, but perhaps at another rate (another --sim-file)
+        try:  # checked when it was loaded, but perhaps at another rate or on another stage (another --sim-file)
+            check_within_limits(doc.actuator.limits, stage_limits(config), design_id)
             check_runs_at(doc, design_id, config.sample_rate_hz)
         except CommandRefused as exc:
             store.log_event("design_refused", f"{exc}; the live loop starts with design {BUNDLED_DESIGN_ID} instead")

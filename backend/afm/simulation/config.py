@@ -18,6 +18,7 @@ from pydantic import ConfigDict, Field, model_validator
 
 from afm.documents import read_json, validate_document
 from afm.errors import ModelFileError
+from afm_shared.schemas.actuator import Limits
 from afm_shared.schemas.inputs import InputModel
 
 SIM_FORMAT = "afm-sim/1"
@@ -215,6 +216,16 @@ def load_sim_config(path: str | Path | None = None) -> SimConfig:
         except ModelFileError as exc:
             raise ModelFileError(f"{p}: actuator_file: {exc}") from None
     return cfg
+
+
+def stage_limits(cfg: SimConfig) -> Limits:
+    """The simulated stage's own limits: its hidden actuator file's, else the bundled model's.
+
+    A design's may be narrower, never wider (``afm.targets.target.check_within_limits``).
+    """
+    from afm.model.actuator import load_actuator
+
+    return load_actuator(cfg.actuator_file).limits
 
 
 def parse_sim_config(raw: object, source: str = "simulation settings") -> SimConfig:

@@ -54,14 +54,15 @@ from afm.documents import plain_data
 from afm.errors import AFMError
 from afm.plans.plan import Plan, PlanError, parse_plan
 from afm.realtime import request_real_time
-from afm.simulation.config import SimConfig
+from afm.simulation.config import SimConfig, stage_limits
 from afm.simulation.discrete import DiscreteController
 from afm.simulation.engine import Simulator
 from afm.simulation.probe import load_probe
 from afm.targets import wire
 from afm.targets.sim import SimTarget
-from afm.targets.target import TELEMETRY_COLUMNS, CommandRefused, check_runs_at
+from afm.targets.target import TELEMETRY_COLUMNS, CommandRefused, check_runs_at, check_within_limits
 from afm_shared.schemas import SWEEP_RECORDED_COLUMNS, DesignDocument
+from afm_shared.schemas.actuator import Limits
 
 log = logging.getLogger("afm.emulator")
 
@@ -103,10 +104,13 @@ class Installed:
     digest: str
 
 
-def prepare_upload(upload: wire.Upload, sample_rate_hz: float, setpoint_range_hz: tuple[float, float]) -> Installed:
+def prepare_upload(
+    upload: wire.Upload, sample_rate_hz: float, setpoint_range_hz: tuple[float, float], stage: Limits
+) -> Installed:
     """Check an upload against this target before the loop is touched.
 
-    ``setpoint_range_hz``: the force setpoints this target's probe allows (a protocol's force phase must keep to it).
+    ``setpoint_range_hz``: the force setpoints this target's probe allows (a protocol's force phase must keep to it);
+    ``stage``: the limits of its stage (the upload's safety limits may be narrower, not wider).
 
     Raises
     ------
@@ -120,6 +124,7 @@ def prepare_upload(upload: wire.Upload, sample_rate_hz: float, setpoint_range_hz
             f"the controllers were discretised at {upload.sample_rate_hz:g} Hz but this target runs at "
             f"{sample_rate_hz:g} Hz: discretise them at the rate its hello announces"
         )
+    check_within_limits(upload.safety, stage, upload.design_id, "the upload's safety limits")
     try:
         design = parse_design(json.loads(upload.design_json), f"uploaded design {upload.design_id}")
     except ValueError as exc:  # JSONDecodeError, and DesignFileError is an AFMError
@@ -432,6 +437,7 @@ class Emulator:
 
     def __init__(self, config: SimConfig, *, watchdog_s: float = wire.WATCHDOG_S, speed: float = 1.0):
         self.config = config
+        self.stage = stage_limits(config)
         self.speed = speed
         self.watchdog_s = watchdog_s
         self.loop: SimTarget | None = None
@@ -595,7 +601,9 @@ class Emulator:
         raise CommandRefused(f"command {getattr(msg, 'type', '?')!r} is not supported by this target")
 
     def _upload(self, msg: wire.Upload) -> dict:
-        inst = prepare_upload(msg, self.config.sample_rate_hz, load_probe(self.config.probe.file).setpoint_range_hz)
+        inst = prepare_upload(
+            msg, self.config.sample_rate_hz, load_probe(self.config.probe.file).setpoint_range_hz, self.stage
+        )
         if self._warm is not None:
             self._warm.join()
         loop = self.loop

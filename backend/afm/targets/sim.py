@@ -37,9 +37,16 @@ from afm.plans.supervisor import RETRACT_PHASES, Supervisor, sim_margins
 from afm.plans.sweep import SweepSink, SweepStream, sweep_center, sweep_plan
 from afm.realtime import normal_scheduling, request_real_time
 from afm.simulation import kernel as kn
-from afm.simulation.config import SimConfig, load_sim_config
+from afm.simulation.config import SimConfig, load_sim_config, stage_limits
 from afm.simulation.engine import SimulationDiverged, Simulator
-from afm.targets.target import CommandRefused, EventSource, LoopStats, TelemetryRing, check_runs_at
+from afm.targets.target import (
+    CommandRefused,
+    EventSource,
+    LoopStats,
+    TelemetryRing,
+    check_runs_at,
+    check_within_limits,
+)
 from afm_shared.schemas import CONTROLLER_CODES, DesignDocument, LoopState, SafetyLimits, SweepRequest, SwitchInfo
 
 log = logging.getLogger("afm.targets.sim")
@@ -111,6 +118,7 @@ class SimTarget(EventSource):
         self._adapt, self._protocols = adapt, protocols
         self.adaptation: dict[str, float] = {}
         self.config = config or load_sim_config()
+        self.stage_limits = stage_limits(self.config)
         self.tick_s, self.max_lag_s = tick_s, max_lag_s
         self.telemetry = TelemetryRing(ring_capacity)
         self._commands: queue.Queue = queue.Queue()
@@ -407,8 +415,10 @@ class SimTarget(EventSource):
     ) -> None:
         """Run another design (tip retracted only); ``adapt`` and ``protocols`` replace the ones given at start.
 
-        Refused when a controller would be unstable at this loop's rate (:func:`check_runs_at`).
+        Refused when a controller would be unstable at this loop's rate (:func:`check_runs_at`), or when the
+        design's limits go beyond the simulated stage's (:func:`check_within_limits`).
         """
+        check_within_limits(design.actuator.limits, self.stage_limits, design_id)
         # here, not on the loop's thread: an eigenvalue problem per model
         check_runs_at(design, design_id, self.config.sample_rate_hz)
 

@@ -66,6 +66,44 @@ def check_runs_at(design: DesignDocument, design_id: str, sample_rate_hz: float)
             )
 
 
+def check_within_limits(
+    limits: LimitsLike, instrument: LimitsLike, design_id: str, what: str = "its actuator model"
+) -> None:
+    """Refuse a design that would drive the stage beyond the instrument's own limits.
+
+    The loop clips its voltage to the design's ``u_min_v``..``u_max_v`` and
+    trips at its ``fine_travel_m``: a design whose actuator model (sent
+    inline with a design request) widens them would have the loop enforce
+    limits the stage does not have. Narrower limits are fine.
+
+    Raises
+    ------
+    CommandRefused
+        Naming each limit beyond the instrument's.
+    """
+    beyond = []
+    if limits.u_min_v < instrument.u_min_v:
+        beyond.append(f"u_min_v {limits.u_min_v:g} V below the instrument's {instrument.u_min_v:g} V")
+    if limits.u_max_v > instrument.u_max_v:
+        beyond.append(f"u_max_v {limits.u_max_v:g} V above the instrument's {instrument.u_max_v:g} V")
+    if limits.fine_travel_m > instrument.fine_travel_m:
+        beyond.append(
+            f"fine_travel_m {limits.fine_travel_m:g} m beyond the instrument's {instrument.fine_travel_m:g} m"
+        )
+    if beyond:
+        raise CommandRefused(
+            f"design {design_id}: {what} would let the loop drive the stage beyond its limits: {'; '.join(beyond)}"
+        )
+
+
+class LimitsLike(Protocol):
+    """The safety limits of a stage (``afm_shared.schemas.actuator.Limits``, or an upload's ``safety``)."""
+
+    u_min_v: float
+    u_max_v: float
+    fine_travel_m: float
+
+
 @dataclass(frozen=True)
 class LoopStats:
     loop_rate_hz: float

@@ -281,3 +281,39 @@ def test_the_retract_answers_under_a_body_flood_and_200_websocket_clients(servic
                 break
             time.sleep(0.1)
         assert logged == len(lat_ms)  # every acknowledged retract is in the audit log
+
+
+def test_clients_that_read_nothing_give_their_places_back_once_dropped(tmp_path):
+    """Two sockets that upgrade and never read, the client cap at two: once dropped (a frame waited 2 s for each),
+    their close frames wait no longer than that either. Before, the close waited on the sockets forever and held
+    their places: sixteen such sockets kept every other client, the UI's included, out."""
+    from tests.service.conftest import serve_in_thread
+
+    with serve_in_thread(tmp_path / "data", live_loop=True, max_telemetry_clients=2) as svc:
+        url = urlsplit(svc.url)
+        stalled = []
+        for _ in range(2):
+            s = socket.socket()
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # full after a few frames
+            s.connect((url.hostname, url.port))
+            s.sendall(
+                f"GET /ws/telemetry?rate_hz=50000 HTTP/1.1\r\nHost: {url.netloc}\r\nUpgrade: websocket\r\n"
+                "Connection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
+                "Sec-WebSocket-Version: 13\r\n\r\n".encode()
+            )
+            stalled.append(s)
+        try:
+            ws_url = svc.url.replace("http", "ws", 1) + "/ws/telemetry?rate_hz=10"
+            deadline = time.monotonic() + 90
+            while True:
+                try:
+                    with ws_connect(ws_url, open_timeout=10) as ws:
+                        assert json.loads(ws.recv(timeout=10))["type"] == "hello"
+                        break
+                except websockets.InvalidStatus as exc:
+                    assert exc.response.status_code == 503
+                assert time.monotonic() < deadline, "the stalled sockets still hold the client cap after 90 s"
+                time.sleep(0.5)
+        finally:
+            for s in stalled:
+                s.close()

@@ -84,8 +84,19 @@ def test_json_and_binary_clients_read_the_same_samples_from_the_live_loop(servic
     assert "state" in {m["type"] for m in other_t} and "state" in {m["type"] for m in other_b}
 
 
-def test_an_unknown_encoding_is_refused_before_the_upgrade_naming_the_problem(service):
-    url = service.url.replace("http", "ws", 1) + "/ws/telemetry?rate_hz=1000&encoding=xml"
+@pytest.mark.parametrize(
+    ("query", "detail"),
+    [
+        ("rate_hz=1000&encoding=xml", "encoding must be one of json, binary, got 'xml'"),
+        # a bare 403 with an empty body before: the query's own validation, which a WebSocket route cannot explain
+        ("rate_hz=abc", "rate_hz must be a number of samples per second in (0, 50000], got 'abc'"),
+        ("rate_hz=0", "rate_hz must be a number of samples per second in (0, 50000], got '0'"),
+        ("rate_hz=nan", "rate_hz must be a number of samples per second in (0, 50000], got 'nan'"),
+        ("rate_hz=50001", "rate_hz must be a number of samples per second in (0, 50000], got '50001'"),
+    ],
+)
+def test_a_bad_query_is_refused_before_the_upgrade_naming_the_problem(service, query, detail):
+    url = service.url.replace("http", "ws", 1) + "/ws/telemetry?" + query
 
     async def attempt():
         try:
@@ -97,4 +108,4 @@ def test_an_unknown_encoding_is_refused_before_the_upgrade_naming_the_problem(se
     refused = run_in_own_loop(attempt())
     assert isinstance(refused, websockets.InvalidStatus), refused
     assert refused.response.status_code == 422
-    assert json.loads(refused.response.body) == {"detail": "encoding must be one of json, binary, got 'xml'"}
+    assert json.loads(refused.response.body) == {"detail": detail}

@@ -66,11 +66,16 @@ def _decimation(loop_rate: float, rate_hz: float) -> int:
 @router.websocket("/ws/telemetry")
 async def telemetry(
     ws: WebSocket,
-    rate_hz: float = Query(1000.0, gt=0, le=50000),
+    rate_hz: str = Query("1000", description="samples per second to send, at most 50000 (the loop's rate)"),
     encoding: str = Query("json", description="samples frames as JSON text (`json`) or binary (`binary`)"),
 ) -> None:
-    if encoding not in ENCODINGS:  # refused here, not by the query's validation: that says 403 and nothing else
+    # both refused here, not by the query's validation: a WebSocket route's says 403 and nothing else
+    if encoding not in ENCODINGS:
         await _refuse(ws, f"encoding must be one of {', '.join(ENCODINGS)}, got {encoding[:40]!r}", 422)
+        return
+    rate = _rate(rate_hz)
+    if rate is None:
+        await _refuse(ws, f"rate_hz must be a number of samples per second in (0, 50000], got {rate_hz[:40]!r}", 422)
         return
     state = ws.app.state
     cap = state.settings.max_telemetry_clients
@@ -81,9 +86,17 @@ async def telemetry(
         return
     state.telemetry_clients = serving + 1
     try:
-        await _stream(ws, rate_hz, encoding)
+        await _stream(ws, rate, encoding)
     finally:
         state.telemetry_clients -= 1
+
+
+def _rate(text: str) -> float | None:
+    try:
+        rate = float(text)
+    except ValueError:
+        return None
+    return rate if 0 < rate <= 50000 else None  # NaN fails both
 
 
 async def _refuse(ws: WebSocket, reason: str, status: int = 503) -> None:
@@ -185,5 +198,7 @@ async def _stream(ws: WebSocket, rate_hz: float, encoding: Literal["json", "bina
         reader.cancel()
         with contextlib.suppress(BaseException):
             await reader
+        # bounded: a client that reads nothing takes no close frame either, and would keep its place in the
+        # client cap for as long as it holds the socket open (16 such sockets locked everyone else out)
         with contextlib.suppress(Exception):
-            await ws.close(close_code, close_reason)
+            await asyncio.wait_for(ws.close(close_code, close_reason), CLIENT_SEND_TIMEOUT_S)

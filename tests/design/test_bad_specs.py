@@ -82,6 +82,8 @@ def _mutated(raw, path, value):
         (("compensators", "poles"), [-5e4, -5e4], "duplicate pole"),
         (("force_pid", "slope_hz_per_m"), 0.0, "non-zero"),
         (("c1", "unknown_field"), 3, "c1.unknown_field"),
+        # numpy refused it mid-job, as an internal error of the synthesis (seed + iteration beyond 2**32 - 1)
+        (("c2", "search", "seed"), 2**32, r"c2\.search\.seed: Input should be less than or equal to 4294967285"),
     ],
 )
 def test_bad_spec_is_refused_with_the_field_named(paper_raw, path, value, message):

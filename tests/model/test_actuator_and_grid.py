@@ -119,7 +119,7 @@ def test_a_user_model_file_is_loaded(tmp_path):
         (lambda d: d.update(format="afm-actuator/9"), "format must be"),
         (lambda d: d.pop("limits"), "limits"),
         (lambda d: d["actuators"][0].update(fundamental_hz="fast"), "actuators.0.fundamental_hz"),
-        (lambda d: d["delay_s"].update(count=True), "delay_s.count: a number is expected, not true or false"),
+        (lambda d: d["delay_s"].update(count=True), "delay_s.count: an integer is expected, not true or false"),
         # 3 x 100 x 5 = 1500 models, every one analysed for each candidate of a design
         (lambda d: d["static_gain_m_per_v"].update(count=100), r"the grid would hold 1500 models .*at most 1000"),
     ],

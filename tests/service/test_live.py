@@ -196,7 +196,9 @@ def test_a_second_operator_is_refused_while_the_first_holds_control(service, op)
         # JSON's true is no number (pydantic would have taken it for 1: a sweep at 1 rad/s, a setpoint of 1 Hz)
         ("/api/loop/force-setpoint", {"delta_f_hz": True}, "body.delta_f_hz: a number is expected, not true or false"),
         ("/api/sweeps", {"omega_rad_s": True, "amplitude_m": 1e-7, "cycles": 2}, "body.omega_rad_s: a number"),
-        ("/api/sweeps", {"omega_rad_s": 1, "amplitude_m": 1e-7, "cycles": True}, "body.cycles: a number"),
+        ("/api/sweeps", {"omega_rad_s": 1, "amplitude_m": 1e-7, "cycles": True}, "body.cycles: an integer"),
+        # nor is a string (pydantic parsed it: a setpoint set from "-0.3")
+        ("/api/loop/force-setpoint", {"delta_f_hz": "-0.3"}, "body.delta_f_hz: a number is expected, not the string"),
     ],
 )
 def test_invalid_bodies_are_422_naming_the_field_and_the_loop_runs_on(service, op, landed, path, body, field):

@@ -111,7 +111,7 @@ def test_unknown_phases_are_refused(p2_raw):
         (("format",), "afm-protocol/0", "format"),
         # a position is a number or anchored: a mistake is named in the form it is written in, and only there
         (("phases", 0, "reference", "value"), {"anchor": "z_at_entri"}, r"value\.anchored\.anchor: Input should be "),
-        (("phases", 0, "reference", "value"), "far", r"value\.number: Input should be a valid number[^;]*$"),
+        (("phases", 0, "reference", "value"), "far", r"reference\.value: a number is expected, not the string 'far'$"),
         (
             ("phases", 0, "exits", 0, "when", "value"),
             {"anchor": "detection_z", "offset": 1},
@@ -119,7 +119,7 @@ def test_unknown_phases_are_refused(p2_raw):
         ),
         # true is no number (pydantic would take it for 1 rad/s, 1 visit)
         (("phases", 1, "reference", "omega_rad_s"), True, r"omega_rad_s: a number is expected, not true or false$"),
-        (("phases", 0, "max_visits"), True, r"max_visits: a number is expected"),
+        (("phases", 0, "max_visits"), True, r"max_visits: an integer is expected, not true or false$"),
     ],
 )
 def test_a_bad_protocol_parameter_is_named(p2_raw, path, value, named):
@@ -254,7 +254,7 @@ def test_unreadable_simulation_settings_are_refused(tmp_path):
         (lambda d: d["c1"].update(Bcu=[[1.0]]), "Bcu must be 5x1"),
         (lambda d: d.pop("force_pid"), "force_pid"),
         (lambda d: d.update(format="afm-design/0"), "format"),
-        (lambda d: d["c1"].update(order=True), "c1.order: a number is expected, not true or false"),
+        (lambda d: d["c1"].update(order=True), "c1.order: an integer is expected, not true or false"),
     ],
 )
 def test_a_design_file_of_the_wrong_shape_is_refused(tmp_path, paper_design, change, message):

@@ -232,7 +232,13 @@ class PerformanceSpec(_Strict):
 class SearchSpec(_Strict):
     """Settings of the seeded global search of free poles (differential evolution)."""
 
-    seed: int = Field(default=1, ge=0)
+    seed: int = Field(
+        default=1,
+        ge=0,
+        # numpy's seeds end at 2**32 - 1 and iteration i of the robustification searches with seed + i
+        le=2**32 - 1 - MAX_ITERATIONS,
+        description="seed of the search's random numbers (iteration i uses seed + i)",
+    )
     popsize: int = Field(default=12, ge=4, le=MAX_POPSIZE, description="population per free parameter")
     maxiter: int = Field(default=40, ge=1, le=MAX_MAXITER, description="generations of the search")
     target_score: float = Field(

@@ -1,12 +1,13 @@
-"""What every schema of a user's or a file's input shares: ``true`` and ``false`` are not numbers.
+"""What every schema of a user's or a file's input shares: ``true``, ``false`` and ``"-0.3"`` are not numbers.
 
-pydantic's lax mode takes a boolean for a ``float`` or ``int`` field (``True`` is 1):
-``{"omega_rad_s": true}`` would have run a sweep at 1 rad/s, ``"setpoint_hz": true``
-put a plan's force setpoint at +1 Hz and ``"overshoot_max_pct": true`` asked a
-design for 1 % overshoot, each without a word. Strict mode would refuse them, but
-also the JSON list a tuple field is read from. :class:`InputModel` refuses a
-boolean (or a list holding one) only where the field takes a number and no
-boolean, and says so at the field's location.
+pydantic's lax mode takes a boolean or a numeric string for a ``float`` or ``int``
+field (``True`` is 1): ``{"omega_rad_s": true}`` would have run a sweep at 1 rad/s,
+``"setpoint_hz": true`` put a plan's force setpoint at +1 Hz and
+``"overshoot_max_pct": true`` asked a design for 1 % overshoot, each without a
+word; ``{"delta_f_hz": "-0.3"}`` set a setpoint from a string. Strict mode would
+refuse them, but also the JSON list a tuple field is read from. :class:`InputModel`
+refuses a boolean or a string (or a list holding one) only where the field takes
+a number and no boolean (no string), and says so at the field's location.
 
 >>> from pydantic import ValidationError
 >>> class Sweep(InputModel):
@@ -19,6 +20,11 @@ boolean, and says so at the field's location.
 ... except ValidationError as exc:
 ...     print(exc.errors()[0]["loc"], exc.errors()[0]["msg"])
 ('omega_rad_s',) Value error, a number is expected, not true or false
+>>> try:
+...     Sweep(omega_rad_s="5")
+... except ValidationError as exc:
+...     print(exc.errors()[0]["msg"])
+Value error, a number is expected, not the string '5'
 """
 
 from __future__ import annotations
@@ -41,19 +47,30 @@ class InputModel(BaseModel):
     @classmethod
     def _no_boolean_for_a_number(cls, value: Any, info: ValidationInfo) -> Any:
         takes = _takes_numbers(cls, info.field_name)
-        if isinstance(value, bool) and takes.value:
-            raise ValueError("a number is expected, not true or false")
+        if takes.value and (problem := _not_a_number(value, takes.noun, takes.strings)):
+            raise ValueError(problem)
         if isinstance(value, list | tuple) and takes.items:
             for i, x in enumerate(value):
-                if isinstance(x, bool):
-                    raise ValueError(f"item {i}: a number is expected, not true or false")
+                if problem := _not_a_number(x, "a number", False):
+                    raise ValueError(f"item {i}: {problem}")
         return value
+
+
+def _not_a_number(value: Any, noun: str, strings: bool) -> str | None:
+    """Why ``value`` is refused where ``noun`` is expected (``strings``: the field also takes words), or None."""
+    if isinstance(value, bool):
+        return f"{noun} is expected, not true or false"
+    if isinstance(value, str) and not strings:
+        return f"{noun} is expected, not the string {value[:40]!r}"
+    return None
 
 
 @dataclass(frozen=True)
 class _Takes:
     value: bool  # the field's value may be a number, and not a boolean
     items: bool  # it may be a list or tuple of plain numbers
+    strings: bool = False  # it may be a string too (a word such as "current")
+    noun: str = "a number"  # what it expects: "an integer" where it takes no float
 
 
 @functools.cache
@@ -69,7 +86,8 @@ def _takes_numbers(cls: type[BaseModel], field_name: str | None) -> _Takes:
         and typing.get_args(f)
         for f in forms
     )
-    return _Takes(value, items)
+    integer = int in forms and float not in forms
+    return _Takes(value, items, any(f is str for f in forms), "an integer" if integer else "a number")
 
 
 def _forms(tp: Any) -> list[Any]:

@@ -318,7 +318,7 @@ class StateMsg(_Msg):
     state: LoopState
 
 
-class TelemetryConfig(_Msg):
+class TelemetryConfig(_Msg, InputModel):
     """Client -> server on ``/ws/telemetry``: change the rate (entries per second)."""
 
     type: Literal["config"] = "config"

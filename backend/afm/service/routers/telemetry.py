@@ -10,8 +10,9 @@ binary message of little-endian float64 columns behind a JSON header
 errors are JSON text either way. The loop never waits for a client: one that
 falls behind loses its oldest frames and its next frame says so
 (``overflow``, ``dropped``); one whose socket does not take a frame within
-``CLIENT_SEND_TIMEOUT_S`` is dropped: it is sent nothing more, and its close frame
-(1008, saying why) follows what its socket still holds, should it read again.
+``CLIENT_SEND_TIMEOUT_S`` is dropped: it is sent nothing more, its place in
+the client cap is free at once, and its close frame (1008, saying why) follows
+what its socket still holds, should it read again within ``CLOSE_TIMEOUT_S``.
 
 A client only ever sends small telemetry configs. Anything else (a binary
 frame, a message over ``MAX_CLIENT_MESSAGE``, invalid JSON, a wrong field)
@@ -33,6 +34,7 @@ import asyncio
 import contextlib
 import json
 import time
+from collections.abc import Callable
 from typing import Literal
 
 from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect
@@ -45,6 +47,8 @@ from afm_shared.schemas import StateMsg, TelemetryConfig, TelemetryHello
 router = APIRouter(tags=["telemetry"])
 
 STATE_PERIOD_S = 0.1
+#: how long a dropped client's close frame (its reason) waits for the client to read it, s
+CLOSE_TIMEOUT_S = 30.0
 #: a WebSocket client whose socket takes no frame for this long is dropped (the wire to a target has its own)
 CLIENT_SEND_TIMEOUT_S = 2.0
 MAX_CLIENT_MESSAGE = 4096
@@ -85,10 +89,18 @@ async def telemetry(
                           f"(setting max_telemetry_clients = {cap}): try again later")  # fmt: skip
         return
     state.telemetry_clients = serving + 1
+    counted = True
+
+    def release() -> None:  # once: when the stream ends, before its close frame is waited for
+        nonlocal counted
+        if counted:
+            counted = False
+            state.telemetry_clients -= 1
+
     try:
-        await _stream(ws, rate, encoding)
+        await _stream(ws, rate, encoding, release)
     finally:
-        state.telemetry_clients -= 1
+        release()
 
 
 def _rate(text: str) -> float | None:
@@ -110,7 +122,9 @@ async def _refuse(ws: WebSocket, reason: str, status: int = 503) -> None:
         await ws.close(TRY_AGAIN_LATER if status == 503 else POLICY_VIOLATION, reason[:120])
 
 
-async def _stream(ws: WebSocket, rate_hz: float, encoding: Literal["json", "binary"]) -> None:
+async def _stream(
+    ws: WebSocket, rate_hz: float, encoding: Literal["json", "binary"], release: Callable[[], None]
+) -> None:
     app = ws.app
     target = app.state.target
     await ws.accept()
@@ -198,7 +212,9 @@ async def _stream(ws: WebSocket, rate_hz: float, encoding: Literal["json", "bina
         reader.cancel()
         with contextlib.suppress(BaseException):
             await reader
-        # bounded: a client that reads nothing takes no close frame either, and would keep its place in the
-        # client cap for as long as it holds the socket open (16 such sockets locked everyone else out)
+        # a client that reads nothing takes no close frame either: its place in the client cap is given back
+        # now (sixteen such sockets kept everyone else out while they stayed open), and the frame that says why
+        # waits for it a while, not for ever
+        release()
         with contextlib.suppress(Exception):
-            await asyncio.wait_for(ws.close(close_code, close_reason), CLIENT_SEND_TIMEOUT_S)
+            await asyncio.wait_for(ws.close(close_code, close_reason), CLOSE_TIMEOUT_S)

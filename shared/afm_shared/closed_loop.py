@@ -1,6 +1,6 @@
 """The closed loop of one controller with each model of a set: the one builder of the backend and the UI.
 
-The product's controller convention (``shared/design/ESA-NOTES.md`` section
+The product's controller convention (``docs/esa-notes.md`` section
 1, positive feedback): ``xc' = Ac xc + Bcy y + Bcr r``, ``u = Cc xc + Dcy y +
 Dcr r``, on single-input single-output models ``x' = A x + b u``, ``y = c x``.
 The analysis (exact steps, margins), the synthesis and the UI's step plots

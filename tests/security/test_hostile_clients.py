@@ -317,3 +317,38 @@ def test_clients_that_read_nothing_give_their_places_back_once_dropped(tmp_path)
         finally:
             for s in stalled:
                 s.close()
+
+
+def test_pages_of_events_are_built_one_at_a_time_whatever_the_readers(tmp_path):
+    """Anyone may read the audit log, 1000 events (230 KB) a page: ten clients reading it in a loop took the retract
+    from 5 ms to 77-95 ms (median), each page built on a thread of its own. On the service's one reads thread they
+    take one thread's share of the GIL; every page is still answered in full."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    from tests.service.conftest import serve_in_thread
+
+    with serve_in_thread(tmp_path / "data", live_loop=False) as svc:
+        events = svc.app.state.store.events
+        for i in range(300):
+            events.log("test", f"event {i}", origin="tests")
+        real_page, inside, most = events.page, [0], [0]
+        lock = threading.Lock()
+
+        def watched(*args, **kwargs):  # the store's own query, counted while it runs
+            with lock:
+                inside[0] += 1
+                most[0] = max(most[0], inside[0])
+            try:
+                time.sleep(0.05)  # long enough for the others to be asked meanwhile
+                return real_page(*args, **kwargs)
+            finally:
+                with lock:
+                    inside[0] -= 1
+
+        events.page = watched
+        with ThreadPoolExecutor(8) as pool:
+            pages = list(pool.map(lambda _: httpx.get(f"{svc.url}/api/events?limit=1000", timeout=60), range(8)))
+        assert [r.status_code for r in pages] == [200] * 8
+        assert all(len(r.json()["events"]) >= 300 for r in pages)
+        assert most[0] == 1, f"{most[0]} pages were built at once"

@@ -198,8 +198,8 @@ def test_fig19_hysteresis_in_sigmas_at_5_rad_s_and_not_at_0_5(fig19):
 @pytest.mark.slow
 def test_fig19_hysteresis_at_5_rad_s_is_the_pll_lag(fig19):
     """The separation is what the PLL's delay makes of the sweep's own slope and speed (2 |dDelta-f/dz| v lag):
-    measured (seed 1) 87 / 49 / 42 mHz against 100 / 50 / 58 mHz predicted for 1 um / 200 / 150 nm. The small
-    ranges cannot separate by more sigmas than the lag predicts (2.7-3.1), whatever the analysis."""
+    measured (seed 1, 2026-12-24) 90.0 / 44.9 / 41.1 mHz against 90.4 / 65.8 / 57.7 mHz predicted for 1 um / 200 /
+    150 nm. The small ranges cannot separate by more sigmas than the lag predicts (3.1-3.5), whatever the analysis."""
     for seed in SEEDS:
         for s in fig19[seed]["doc"]["sweeps"]:
             pred, meas = s["lag_separation_hz"], s["separation_hz"]

@@ -189,9 +189,11 @@ def run_simulate_cmd(args) -> int:
     sp = agg["spread"]
     if sp["min_true_gap_m"] is not None:
         det = sp["detection_time_s"]
-        det_txt = (
-            "none" if det is None else f"{det['min'] * 1e3:.1f}/{det['median'] * 1e3:.1f}/{det['max'] * 1e3:.1f} ms"
-        )
+        if det is None:
+            det_txt = "none"
+        else:  # ms below a second, s beyond (a woodpecker approach takes minutes: not "777982.9 ms")
+            scale, unit, digits = (1e3, "ms", 1) if det["max"] < 1.0 else (1.0, "s", 2)
+            det_txt = "/".join(f"{det[k] * scale:.{digits}f}" for k in ("min", "median", "max")) + f" {unit}"
         g, m = sp["min_true_gap_m"], sp["margin_m"]
         print(
             f"over the runs (min/median/max): detection {det_txt}; min true gap {g['min'] * 1e9:.2f}/"

@@ -1,6 +1,6 @@
 """A linear controller of the Z actuator, and its closed loop with one model.
 
-The product's controller convention (``shared/design/ESA-NOTES.md``
+The product's controller convention (``docs/esa-notes.md``
 section 1): ``xc' = Ac xc + Bcy y + Bcr r``, ``u = Cc xc + Dcy y + Dcr r``;
 every synthesis (ESA, H-infinity, the compensators' hosts) produces one and
 every analysis and simulation consumes one, so it lives below them all.

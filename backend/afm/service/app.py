@@ -13,6 +13,8 @@
 ``writer``          the :class:`~afm.service.live.Writer` thread of the loop's store writes
 ``safety``          the executor of retract commands (its own threads: a flood of requests that
                     exhausts the shared thread pool cannot hold up a retract)
+``reads``           the executor of the heavy reads anyone may make (a page of events): one thread,
+                    so that any number of readers take one thread's share of the GIL from the retract
 ``started_at``      ``time.monotonic()`` at creation (health's uptime)
 """
 
@@ -93,6 +95,7 @@ def create_app(settings: Settings, target: object | None = None, *, live_loop: b
     writer = Writer()
     hub = EventHub(store, writer)
     safety = ThreadPoolExecutor(max_workers=2, thread_name_prefix="afm-retract")
+    reads = ThreadPoolExecutor(max_workers=1, thread_name_prefix="afm-reads")
     if target is None and live_loop:
         try:
             target = make_target(settings, store)
@@ -122,6 +125,7 @@ def create_app(settings: Settings, target: object | None = None, *, live_loop: b
                 target.stop()
             runner.close()
             safety.shutdown(wait=True)
+            reads.shutdown(wait=True, cancel_futures=True)
             writer.close()
             store.close()
 
@@ -141,6 +145,7 @@ def create_app(settings: Settings, target: object | None = None, *, live_loop: b
     app.state.events = hub
     app.state.writer = writer
     app.state.safety = safety
+    app.state.reads = reads
     app.state.started_at = time.monotonic()
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(UnknownIdError, _unknown_id)

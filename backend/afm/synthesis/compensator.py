@@ -12,7 +12,7 @@ outputs" U_k and the tracking integral (p_eff = 2, no observer)::
 
 Two assignments (the paper's -5e4 and -4e4 rad/s) fix ky and ki exactly; the
 other poles of the compensated loop move towards the zeros of model (23),
-which are the observer poles (ESA-NOTES section 5), hence stable. Model (23)
+which are the observer poles (docs/esa-notes.md section 5), hence stable. Model (23)
 does not depend on the plant uncertainty, so one assignment is exact.
 """
 

@@ -1,6 +1,6 @@
 """Multimodel eigenstructure assignment with modal observers (paper Section IV).
 
-One sign convention, used everywhere (``shared/design/ESA-NOTES.md`` section 1,
+One sign convention, used everywhere (``docs/esa-notes.md`` section 1,
 positive feedback, as the paper's eqs. 14, 19, 21, 22)::
 
     plant        x'  = A x + B u,          y = C x
@@ -214,7 +214,7 @@ def constraint_vector(model: PlantModel, lam: complex, bank: ObserverBank) -> np
     """Column ``w`` of the constraint ``K w = omega = 1`` for pole ``lam`` on ``model``.
 
     ``w = [C nu; gamma; xi]`` with ``gamma = (lam I - Lo)^-1 (G - To C nu)``
-    (eq. 14 with the controller's own fixed G, ESA-NOTES section 3).
+    (eq. 14 with the controller's own fixed G, docs/esa-notes.md section 3).
     """
     return constraint_vectors(model, [lam], bank)[0]
 

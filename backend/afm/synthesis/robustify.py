@@ -6,7 +6,7 @@
 2. Analysis: every model of the grid, exact step responses, specs.
 3. Robustification: the worst model (unstable first, then the one farthest
    from any specification) receives the next block of constraints and new
-   observers designed on it (ESA-NOTES section 4: designing them on the
+   observers designed on it (docs/esa-notes.md section 4: designing them on the
    nominal model brings the fragility back). All free poles of all blocks are
    then searched together against all models, because the
    reference-to-input zeros sit at the observer poles and stop cancelling on

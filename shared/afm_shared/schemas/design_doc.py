@@ -106,7 +106,7 @@ class AssignmentDoc(_Doc):
 
 
 class GainSolutionDoc(_Doc):
-    """How well-posed the gain solve K W = Omega was (ESA-NOTES section 3)."""
+    """How well-posed the gain solve K W = Omega was (docs/esa-notes.md section 3)."""
 
     n_constraints: int
     n_gains: int

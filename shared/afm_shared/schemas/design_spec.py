@@ -177,7 +177,7 @@ class ConstraintBlock(_Strict):
     robustification block (the analysis picks the model), or an explicit point.
     The first block brings ``(constraints - p_eff)`` observers (``p_eff`` = 2
     with the direct feedthrough Ky, 1 without), every later block as many
-    observers as constraints (ESA-NOTES section 2). When
+    observers as constraints (docs/esa-notes.md section 2). When
     ``observers`` is omitted the tool searches real observer poles in
     ``observer_range_rad_s``.
     """

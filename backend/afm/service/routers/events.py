@@ -7,10 +7,11 @@ incident review, reads them back, page by page, newest first.
 
 from __future__ import annotations
 
+import asyncio
 from dataclasses import asdict
 from typing import Annotated
 
-from fastapi import Query
+from fastapi import Query, Request, Response
 
 from afm.service.deps import StoreDep
 from afm.service.routers import api_router
@@ -24,11 +25,13 @@ SQLITE_INT_MAX = 2**63 - 1
 
 @router.get(
     "",
+    response_model=EventPage,
     summary="The audit log, newest first",
     description="At most `limit` events; `before_id` (the previous page's `next_before_id`) continues with older "
     "ones, `kind` keeps one kind (e.g. `fault`).",
 )
-def list_events(
+async def list_events(
+    request: Request,
     store: StoreDep,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
     # le: SQLite integers are 64-bit; a larger id made the query raise OverflowError (a 500)
@@ -36,11 +39,21 @@ def list_events(
         int | None, Query(ge=1, le=SQLITE_INT_MAX, description="only events with a smaller id")
     ] = None,
     kind: Annotated[str | None, Query(min_length=1, max_length=64, pattern=r"^[a-z_]+$")] = None,
-) -> EventPage:
-    records = store.events.page(limit + 1, before_id, kind)  # one more than asked: is there another page?
-    more = len(records) > limit
-    records = records[:limit]
-    return EventPage(
-        events=[EventEntry(**asdict(r)) for r in records],
-        next_before_id=records[-1].event_id if more else None,
-    )
+) -> Response:
+    def page() -> bytes:
+        records = store.events.page(limit + 1, before_id, kind)  # one more than asked: is there another page?
+        more = len(records) > limit
+        records = records[:limit]
+        return (
+            EventPage(
+                events=[EventEntry(**asdict(r)) for r in records],
+                next_before_id=records[-1].event_id if more else None,
+            )
+            .model_dump_json()
+            .encode()
+        )
+
+    # built and encoded on the service's one reads thread, never several at once: ten clients asking for
+    # 1000 events each (35 ms, 230 KB a page) in a loop took the retract from 5 ms to 77-95 ms
+    body = await asyncio.get_running_loop().run_in_executor(request.app.state.reads, page)
+    return Response(body, media_type="application/json")

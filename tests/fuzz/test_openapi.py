@@ -199,8 +199,10 @@ def _call(case) -> None:
         ("POST", "/api/loop/selector", b'{"position": "\xc3\x28"}', "body.14"),  # not UTF-8
         ("POST", "/api/sweeps", b"\xff\xfe\x00\xd8", "body.0"),  # a UTF-16 BOM, then a lone surrogate
         ("POST", "/api/loop/land", b"[" * 5000 + b"]" * 5000, "body.0"),  # nested too deeply to parse
+        # found by an attacker's review: valid JSON Python will not read (a bare 400)
+        ("POST", "/api/loop/force-setpoint", b'{"delta_f_hz": -1' + b"0" * 4300 + b"}", "body.0"),
     ],
-    ids=["huge-before-id", "not-utf8", "bad-utf16", "deep-nesting"],
+    ids=["huge-before-id", "not-utf8", "bad-utf16", "deep-nesting", "4301-digit-integer"],
 )
 def test_what_the_fuzzing_found_is_a_422_naming_the_place(service, method, path, body, where):
     with service.client(CLIENT) as c:

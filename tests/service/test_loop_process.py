@@ -16,7 +16,7 @@ import pytest
 from afm.service.settings import Settings, SettingsError
 from tests.processes import alive, children
 
-from .conftest import serve_cli, wait_loop
+from .conftest import SIM_SPEED, serve_cli, wait_loop
 
 
 def test_a_loop_process_lands_retracts_and_ends_with_the_service(tmp_path):
@@ -28,6 +28,7 @@ def test_a_loop_process_lands_retracts_and_ends_with_the_service(tmp_path):
         emulators = [pid for pid, cmd in children(svc.process.pid) if "target-emulator" in cmd]
         assert len(emulators) == 1, children(svc.process.pid)
         assert h["loop_process"] and h["target_kind"] == "sim"
+        assert h["sim_speed"] == SIM_SPEED  # the child's pace (it was null: the link does not carry it)
         assert h["target_address"].startswith("127.0.0.1:")
         op = svc.client()
         op.post("/api/loop/land", json={}).raise_for_status()

@@ -128,6 +128,10 @@ class LoopProcessTarget(RemoteTarget):
                 self.child.kill()
                 self.child.wait()
 
+    def health(self) -> dict:
+        """The link's fields, and the pace this object gave its child (``--sim-speed``)."""
+        return {**super().health(), "sim_speed": self._speed}
+
     def _keep_child(self) -> None:
         """Start the child again, on its port, whenever it ends without :meth:`stop` (the link then reconnects)."""
         quick = 0  # ends in a row, each soon after its start: the next start waits longer

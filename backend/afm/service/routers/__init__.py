@@ -106,8 +106,10 @@ class FiniteJSONRoute(APIRoute):
                     raise _not_json(exc.start, f"not {exc.encoding} text at byte {exc.start}") from None
                 except RecursionError:
                     raise _not_json(0, "nested too deeply") from None
-                except ValueError:
+                except json.JSONDecodeError:
                     found = None  # a JSON syntax error: FastAPI's own parser answers it (422 json_invalid)
+                except ValueError as exc:  # valid JSON Python will not read: an integer of over 4300 digits
+                    raise _not_json(0, str(exc)) from None
                 if found is not None:
                     loc, text = found
                     raise RequestValidationError(

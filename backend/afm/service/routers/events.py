@@ -54,6 +54,7 @@ async def list_events(
         )
 
     # built and encoded on the service's one reads thread, never several at once: ten clients asking for
-    # 1000 events each (35 ms, 230 KB a page) in a loop took the retract from 5 ms to 77-95 ms
+    # 1000 events each (25 ms, 190 KB a page) in a loop took the retract's median from 5 ms to 40 ms when each
+    # page had a thread of its own, 12.6 ms so (docs/threat-model.md)
     body = await asyncio.get_running_loop().run_in_executor(request.app.state.reads, page)
     return Response(body, media_type="application/json")

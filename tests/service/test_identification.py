@@ -12,6 +12,7 @@ import time
 import pytest
 
 from afm.model.actuator import load_actuator
+from afm_shared.schemas import EventMsg
 from tests.service.conftest import serve_cli, wait_loop
 
 pytestmark = [pytest.mark.xdist_group("identification"), pytest.mark.slow]
@@ -62,8 +63,12 @@ def test_the_experiments_run_identify_the_stage_and_say_so_in_the_events(op):
     # crash guard slowing the tip where the probe begins to feel the sample, its time limit 5 s
     assert 4.5 < st["instrument_s"] < 3.5 + 5.0 and st["summary"][0].startswith("Z stage: fundamental")
     assert wait_loop(op, lambda s: s["mode"] == "retracted", 10)["mode"] == "retracted"
-    kinds = [e["kind"] for e in op.get("/api/events", params={"limit": 200}).json()["events"]]
+    events = op.get("/api/events", params={"limit": 200}).json()["events"]
+    kinds = [e["kind"] for e in events]
     assert "identification" in kinds and "identification_done" in kinds, kinds
+    # streamed to the clients too, of a kind they read (the UI dropped it as unreadable before)
+    done = next(e for e in events if e["kind"] == "identification_done")
+    EventMsg(kind=done["kind"], time_s=0.0, wall_time=0.0, message=done["message"])
 
 
 def test_a_fit_the_records_cannot_carry_is_reported_failed_naming_the_mode(op):

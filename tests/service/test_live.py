@@ -216,6 +216,17 @@ def test_invalid_bodies_are_422_naming_the_field_and_the_loop_runs_on(service, o
 def test_selector_to_force_control_and_back_is_bumpless(service, op, landed):
     r = op.post("/api/loop/force-setpoint", json={"delta_f_hz": -0.2})
     assert r.status_code == 200 and r.json()["delta_f_hz"] == -0.2
+
+    # the audit log names who set it (the loop's own "setpoint" event says origin "loop"); polled: the answer
+    # waits at most 2 s for the record, a loaded machine's may come later
+    def recorded() -> bool:
+        records = op.get("/api/events", params={"kind": "force_setpoint", "limit": 20}).json()["events"]
+        return any(r["origin"].startswith("operator-1") and "-0.2 Hz" in r["message"] for r in records)
+
+    deadline = time.monotonic() + 30
+    while not recorded():
+        assert time.monotonic() < deadline, "no force_setpoint record naming operator-1 after 30 s"
+        time.sleep(0.1)
     sw = op.post("/api/loop/selector", json={"position": "force"}).json()
     assert sw["to_controller"] == "force" and sw["jump_v"] < 0.1
     st = wait_loop(op, lambda s: s["mode"] == "force_control", 5)

@@ -21,6 +21,7 @@ from afm.design import load_design
 from afm.targets.loop_process import LoopProcessTarget
 from afm.targets.sim import SimTarget
 from afm.targets.target import CommandRefused, check_runs_at
+from afm_shared.schemas import EventMsg
 from tests.service.conftest import SIM_SPEED
 from tests.targets.conftest import WIDE_LIMITS_REFUSAL, WRONG_SIGN_REFUSAL, wide_limits_design, wrong_sign_design
 
@@ -90,6 +91,8 @@ def test_a_loop_process_started_with_it_runs_the_fallback_and_says_why():
         assert re.match(WRONG_SIGN_REFUSAL, refused["message"])
         assert refused["message"].endswith("the live loop starts with design paper-default instead")
         assert (refused["state"].mode, refused["state"].design_id) == ("offline", "paper-default")
+        # as the service streams it: a kind its clients read (the UI dropped events of kinds the schema lacked)
+        EventMsg.model_validate({k: v for k, v in refused.items() if k != "state"})
     finally:
         target.stop()
 

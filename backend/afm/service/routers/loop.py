@@ -147,7 +147,7 @@ def selector(body: SelectorRequest, operator: OperatorDep, target: TargetDep, au
     "(`GET /api/loop` -> limits.setpoint_min_hz/max_hz): 422 outside either.",
     responses=CONTROL_ERRORS,
 )
-def force_setpoint(body: ForceSetpointRequest, operator: OperatorDep, target: TargetDep) -> dict:
+def force_setpoint(body: ForceSetpointRequest, operator: OperatorDep, target: TargetDep, audit: AuditDep) -> dict:
     lim = target.state().limits
     if not lim.setpoint_min_hz <= body.delta_f_hz <= lim.setpoint_max_hz:
         from fastapi.exceptions import RequestValidationError
@@ -161,6 +161,8 @@ def force_setpoint(body: ForceSetpointRequest, operator: OperatorDep, target: Ta
         accepted = target.set_force_setpoint(body.delta_f_hz)
     except CommandRefused as exc:
         raise _refused(exc) from None
+    # the loop's own event says origin "loop": this record names who asked
+    audit("force_setpoint", f"force setpoint {accepted:g} Hz", origin=operator.client)
     return {"delta_f_hz": accepted}
 
 

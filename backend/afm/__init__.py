@@ -29,6 +29,8 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
+import afm.blas_threads  # noqa: F401  (first: a script that imports afm before numpy gets one BLAS thread too)
+
 __version__ = "0.1.0"
 
 if TYPE_CHECKING:  # the heavy imports happen in the functions: ``import afm`` stays instant

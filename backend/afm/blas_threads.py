@@ -8,11 +8,11 @@ design workers need. Measured on the 2-core development VM, ``afm design
 --preset paper``: 31.4 s of CPU for 19.2 s of wall time with OpenBLAS's
 default two threads, 16.4 s of CPU for 16.9 s with one (the same design).
 
-The command line imports this module first, so every process of the product
-(service, design workers, emulator, UI) and everything they start inherit it;
-the test suite does the same. A library user who imports numpy first keeps
-their own setting; ``OPENBLAS_NUM_THREADS`` and the others set in the
-environment always win.
+``import afm`` imports this module first, so every process of the product
+(service, design workers, emulator, UI), everything they start and a script
+that imports ``afm`` before numpy inherit it; the test suite does the same. A
+library user who imports numpy first keeps their own setting;
+``OPENBLAS_NUM_THREADS`` and the others set in the environment always win.
 """
 
 from __future__ import annotations

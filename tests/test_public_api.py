@@ -14,10 +14,11 @@ from afm.errors import SpecError
 
 
 def test_import_afm_stays_light():
-    # the heavy sub-packages load when a function is called, not on ``import afm``
-    code = "import sys, afm; print(sorted(m for m in sys.modules if m.startswith(('afm.', 'numba', 'scipy'))))"
+    # the heavy sub-packages load when a function is called, not on ``import afm``; only the BLAS thread
+    # setting does (os.environ alone: it must come before numpy)
+    code = "import sys, afm; print(sorted(m for m in sys.modules if m.startswith(('afm.', 'numba', 'scipy', 'numpy'))))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
-    assert out.strip() == "[]"
+    assert out.strip() == "['afm.blas_threads']"
 
 
 @pytest.mark.parametrize("package", ["afm.analysis", "afm.synthesis", "afm.simulation", "afm.model"])

@@ -437,7 +437,8 @@ class Emulator:
 
     def __init__(self, config: SimConfig, *, watchdog_s: float = wire.WATCHDOG_S, speed: float = 1.0):
         self.config = config
-        self.stage = stage_limits(config)
+        self.stage = stage_limits(config)  # what an upload is checked against: read once, not at every upload
+        self.setpoint_range_hz = load_probe(config.probe.file).setpoint_range_hz
         self.speed = speed
         self.watchdog_s = watchdog_s
         self.loop: SimTarget | None = None
@@ -601,9 +602,7 @@ class Emulator:
         raise CommandRefused(f"command {getattr(msg, 'type', '?')!r} is not supported by this target")
 
     def _upload(self, msg: wire.Upload) -> dict:
-        inst = prepare_upload(
-            msg, self.config.sample_rate_hz, load_probe(self.config.probe.file).setpoint_range_hz, self.stage
-        )
+        inst = prepare_upload(msg, self.config.sample_rate_hz, self.setpoint_range_hz, self.stage)
         if self._warm is not None:
             self._warm.join()
         loop = self.loop

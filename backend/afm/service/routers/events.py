@@ -53,8 +53,7 @@ async def list_events(
             .encode()
         )
 
-    # built and encoded on the service's one reads thread, never several at once: ten clients asking for
-    # 1000 events each (25 ms, 190 KB a page) in a loop took the retract's median from 5 ms to 40 ms when each
-    # page had a thread of its own, 12.6 ms so (docs/threat-model.md)
+    # built and encoded on the service's one reads thread, never several at once: clients asking for 1000
+    # events each in a loop, each page on a thread of its own, slowed the retract several times over
     body = await asyncio.get_running_loop().run_in_executor(request.app.state.reads, page)
     return Response(body, media_type="application/json")

@@ -178,7 +178,7 @@ def remanence_m(h: Hysteresis, outputs: np.ndarray, u_min_v: float = 0.0) -> flo
     return float(h.weights_m_per_v @ y)
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, inline="always")
 def play_update(u: float, thresholds, outputs) -> None:  # pragma: no cover - compiled
     """Advance every play operator to input ``u`` (in place)."""
     for i in range(thresholds.size):
@@ -192,7 +192,7 @@ def play_update(u: float, thresholds, outputs) -> None:  # pragma: no cover - co
         outputs[i] = y
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, inline="always")
 def hysteresis_output(u: float, thresholds, weights, outputs) -> float:  # pragma: no cover - compiled
     """Static displacement (m) for input ``u`` (V); updates the operator states."""
     play_update(u, thresholds, outputs)

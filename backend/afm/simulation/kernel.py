@@ -50,9 +50,12 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-# compiled functions of other modules, inlined into the loop: numba's cache (cache=True) checks only this file's
-# time stamp, so after editing one of them delete backend/afm/simulation/__pycache__/kernel.*.nb* (a fresh
-# clone has no cache; numba/numba#8396 would extend the check)
+# compiled functions of other modules, inlined into the loop. Every compiled function the loop calls is inlined
+# (inline="always"): a call counts a reference to each array passed in, two atomic operations, and with them a
+# quarter of a sample's time went (perf, 2026-12-24); an inlined body whose branches outlive the array still
+# counts, so reference() takes scalars. numba's cache (cache=True) checks only this file's time stamp, so after
+# editing one of them delete backend/afm/simulation/__pycache__/kernel.*.nb* (a fresh clone has no cache;
+# numba/numba#8396 would extend the check)
 from afm.simulation.hysteresis import hysteresis_output
 from afm.simulation.probe import table_lookup
 from afm_shared.schemas.loop import (
@@ -150,7 +153,7 @@ C_T, C_REF, C_Z, C_DF, C_U, C_CTRL, C_FLAGS, C_ZTRUE, C_GAP, C_PHASE, C_COARSE =
 N_COLS = 11
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, inline="always")
 def controller_output(j, xc, Cc, Dcy, Dcr, order, y, r):  # pragma: no cover - compiled
     u = Dcy[j] * y + Dcr[j] * r
     for i in range(order[j]):
@@ -158,7 +161,7 @@ def controller_output(j, xc, Cc, Dcy, Dcr, order, y, r):  # pragma: no cover - c
     return u
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, inline="always")
 def switch_online(new, fs, ist, xc, Cc, Dcy, Dcr, ky, ki, order):  # pragma: no cover - compiled
     """Bumpless switch to controller ``new`` (0 or 1); returns the voltage jump.
 
@@ -180,23 +183,27 @@ def switch_online(new, fs, ist, xc, Cc, Dcy, Dcr, ky, ki, order):  # pragma: no 
     return jump
 
 
-@numba.njit(cache=True, nogil=True)
-def reference(refp, tau):  # pragma: no cover - compiled
-    kind = int(refp[0])
+@numba.njit(cache=True, nogil=True, inline="always")
+def reference(kind, p1, p2, p3, p4, tau):  # pragma: no cover - compiled
+    """The reference generator ``refp[0]`` with its parameters ``refp[1:5]`` at ``tau`` s into the phase.
+
+    Scalars, not the array: the array would be reference-counted at every sample even inlined (see the
+    imports).
+    """
     if kind == R_HOLD:
-        return refp[1]
+        return p1
     if kind == R_RAMP:  # start, rate, end
-        v = refp[1] + refp[2] * tau
-        if (refp[2] >= 0 and v > refp[3]) or (refp[2] < 0 and v < refp[3]):
-            v = refp[3]
+        v = p1 + p2 * tau
+        if (p2 >= 0 and v > p3) or (p2 < 0 and v < p3):
+            v = p3
         return v
     if kind == R_SINE:  # center, amplitude, omega, phase
-        return refp[1] + refp[2] * np.sin(refp[3] * tau + refp[4])
+        return p1 + p2 * np.sin(p3 * tau + p4)
     # growing sine: center, omega, amplitude rate, max amplitude
-    a = refp[3] * tau
-    if a > refp[4]:
-        a = refp[4]
-    return refp[1] + a * np.sin(refp[2] * tau)
+    a = p3 * tau
+    if a > p4:
+        a = p4
+    return p1 + a * np.sin(p2 * tau)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -666,7 +673,7 @@ def run(
         else:
             # 4. reference and control
             tau = t - fs[PHASE_T0]
-            r = reference(refp, tau)
+            r = reference(int(refp[0]), refp[1], refp[2], refp[3], refp[4], tau)
             if ist[FORCE] == 1:
                 e_f = fs[SETPOINT] - df
                 fs[PID_E] = e_f

@@ -713,7 +713,7 @@ def delta_f_table(
     return DeltaFTable(d_min_m=float(d_min_m), step_m=float(step_m), values_hz=values)
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, inline="always")
 def table_lookup(d_min: float, step: float, values: np.ndarray, d: float) -> float:
     """Delta-f at gap ``d`` from a table (compiled; no allocation).
 

@@ -25,11 +25,11 @@ from afm.errors import AFMError
 M = TypeVar("M", bound=BaseModel)
 
 
-def format_validation_error(exc: ValidationError) -> str:
-    """One line per problem, each naming the field path."""
+def format_validation_error(exc: ValidationError, root: str = "document") -> str:
+    """One line per problem, each naming the field path (``root`` for a problem of the whole)."""
     parts = []
     for err in exc.errors():
-        loc = ".".join(str(x) for x in err["loc"]) or "document"
+        loc = ".".join(str(x) for x in err["loc"]) or root
         msg = err["msg"].removeprefix("Value error, ")
         parts.append(f"{loc}: {msg}")
     return "; ".join(parts)

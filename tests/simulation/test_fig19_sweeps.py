@@ -86,6 +86,14 @@ def test_a_bad_sweep_size_is_refused_naming_the_field(raw, field):
         SweepRequest(omega_rad_s=0.5, cycles=2, **raw)
 
 
+def test_the_cli_names_the_option_of_a_range_that_does_not_fit(tmp_path):
+    # the same refusal as below, after the landing, from the command line: its option, not the field
+    r = afm("sweep", "--omega", "0.5", "--range", "1e-6", "--cycles", "1", "--out", tmp_path / "c.csv")
+    assert r.returncode == 2 and "leaves the fine travel" in r.stderr, r.stderr
+    assert "reduce --range 1000 nm or move --center" in r.stderr and "range_m" not in r.stderr
+    assert not (tmp_path / "c.csv").exists()
+
+
 def test_a_range_that_does_not_fit_below_the_threshold_is_refused_naming_range_m(fine_travel):
     # the default sample puts the -0.4 Hz point at 0.98 um: a 1 um range would go below 0
     req = SweepRequest(omega_rad_s=0.5, range_m=1e-6, cycles=1)
@@ -97,7 +105,11 @@ def test_a_range_that_does_not_fit_below_the_threshold_is_refused_naming_range_m
 
 def test_the_cli_refuses_both_sizes_and_a_missing_report(tmp_path):
     r = afm("sweep", "--omega", "5", "--amplitude", "1e-7", "--range", "2e-7", "--out", tmp_path / "c.csv")
-    assert r.returncode == 2 and "range_m" in r.stderr and "Traceback" not in r.stderr
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    # named as the user gave them: the options, not the request's fields
+    assert "give either --amplitude" in r.stderr and "or --range" in r.stderr and "range_m" not in r.stderr
+    r = afm("sweep", "--omega", "-1", "--amplitude", "1e-7", "--out", tmp_path / "c.csv")
+    assert r.returncode == 2 and "--omega: Input should be greater than 0" in r.stderr
     r = afm("sweep", "--paper-fig19")
     assert r.returncode == 2 and "--report" in r.stderr
     assert list(tmp_path.iterdir()) == []

@@ -148,8 +148,8 @@ def bad_files(tmp_path_factory, paper_design):
         (["simulate", "protocol-i", "--sim", "BAD/sim.json", "--out", "o"], "sample_rate_hz"),
         (["simulate", "protocol-i", "--models", "all", "--out", "o"], "--models must be nominal, grid or montecarlo:N"),
         (["simulate", "protocol-i"], "the following arguments are required: --out"),
-        (["sweep", "--omega", "nan", "--amplitude", "2e-7", "--out", "c.csv"], "omega_rad_s"),
-        (["sweep", "--omega", "0.5", "--amplitude", "2e-7", "--cycles", "0", "--out", "c.csv"], "cycles"),
+        (["sweep", "--omega", "nan", "--amplitude", "2e-7", "--out", "c.csv"], "--omega: "),
+        (["sweep", "--omega", "0.5", "--amplitude", "2e-7", "--cycles", "0", "--out", "c.csv"], "--cycles: "),
     ],
 )
 def test_bad_command_lines_exit_2_with_a_message_and_no_traceback(tmp_path, bad_files, args, message):
@@ -172,7 +172,7 @@ def test_bad_command_lines_exit_2_with_a_message_and_no_traceback(tmp_path, bad_
         (["simulate", "protocol-i", "--models", "montecarlo:0", "--out", "o"], "montecarlo:N"),
         (["simulate", "protocol-i", "--out", "FILE"], "is not a folder"),
         (["simulate", "missing.json", "--out", "o"], "does not exist"),
-        (["sweep", "--omega", "0.5", "--amplitude", "2e-6", "--out", "c.csv"], "amplitude_m"),
+        (["sweep", "--omega", "0.5", "--amplitude", "2e-6", "--out", "c.csv"], "--amplitude: "),
         (["sweep", "--omega", "0.5", "--amplitude", "2e-7", "--center", "1.4e-6", "--out", "c.csv"], "fine travel"),
         (["sweep", "--omega", "0.5", "--amplitude", "2e-7", "--out", "no/such/c.csv"], "does not exist"),
         (["sweep", "--omega", "0.5", "--amplitude", "2e-7", "--out", "."], "is a folder"),

@@ -8,7 +8,9 @@ the problem, no traceback).
 from __future__ import annotations
 
 import argparse
+import re
 import sys
+from collections.abc import Mapping
 from pathlib import Path
 
 import afm.blas_threads  # noqa: F401  (first: before anything imports numpy)
@@ -32,6 +34,22 @@ def check_output_file(path: Path | None) -> None:
         raise AFMError(f"output folder {path.parent} does not exist")
     if path.is_dir():
         raise AFMError(f"--out {path} is a folder; give the file to write")
+
+
+def in_option_names(message: str, options: Mapping[str, str]) -> str:
+    """``message`` with each field name of ``options`` replaced by the option that gave it.
+
+    The schemas' messages name their fields (``range_m``); a command-line user gave an option (``--range``).
+
+    Examples
+    --------
+    >>> in_option_names("reduce range_m 1000 nm; range_ms stays", {"range_m": "--range"})
+    'reduce --range 1000 nm; range_ms stays'
+    """
+    if not options:
+        return message
+    fields = re.compile(r"(?<![\w.-])(" + "|".join(map(re.escape, options)) + r")(?!\w)")
+    return fields.sub(lambda m: options[m.group(1)], message)
 
 
 def build_parser() -> argparse.ArgumentParser:

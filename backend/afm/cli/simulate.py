@@ -30,7 +30,7 @@ import sys
 import time
 from pathlib import Path
 
-from afm.cli import check_output_file
+from afm.cli import check_output_file, in_option_names
 from afm.cli.progress import ProgressPrinter
 from afm.errors import AFMError, RunIncomplete
 
@@ -214,7 +214,14 @@ FIG19_CYCLES = {0.5: 2, 5.0: 10}
 FIG19_INITIAL_GAP_M = 1.15e-6
 
 
-def _sweep_request(omega, amplitude, range_m, cycles, center):
+#: the sweep request's fields and the options of ``afm sweep`` that give them (its messages name the options)
+SWEEP_OPTIONS = {
+    "omega_rad_s": "--omega", "amplitude_m": "--amplitude", "range_m": "--range", "cycles": "--cycles",
+    "center_m": "--center",
+}  # fmt: skip
+
+
+def _sweep_request(omega, amplitude, range_m, cycles, center, options=SWEEP_OPTIONS):
     from pydantic import ValidationError
 
     from afm.documents import format_validation_error
@@ -224,11 +231,12 @@ def _sweep_request(omega, amplitude, range_m, cycles, center):
     try:
         return SweepRequest(**{k: v for k, v in raw.items() if v is not None})
     except ValidationError as exc:
-        raise AFMError(format_validation_error(exc)) from None
+        raise AFMError(in_option_names(format_validation_error(exc, root="the sweep"), options)) from None
 
 
 def run_sweep_cmd(args) -> int:
     from afm.design import load_design
+    from afm.plans.plan import PlanError
     from afm.plans.sweep import (
         FIG19_OMEGAS_RAD_S,
         FIG19_RANGES_M,
@@ -245,14 +253,18 @@ def run_sweep_cmd(args) -> int:
             raise AFMError("--paper-fig19 writes its figure, JSON and CSVs into --report DIR: give --report")
         if args.amplitude is not None or args.range_m is not None or args.omega is not None:
             raise AFMError("--paper-fig19 sets the sizes and speeds itself: leave out --omega, --amplitude, --range")
+        options = {"center_m": "--center"}  # the sizes and speeds are the paper's, not options given
         reqs = [
-            _sweep_request(w, None, r, FIG19_CYCLES[w], args.center) for w in FIG19_OMEGAS_RAD_S for r in FIG19_RANGES_M
+            _sweep_request(w, None, r, FIG19_CYCLES[w], args.center, options)
+            for w in FIG19_OMEGAS_RAD_S
+            for r in FIG19_RANGES_M
         ]
     else:
         if args.omega is None:
             raise AFMError("--omega is required (or --paper-fig19)")
         if args.out is None:
             raise AFMError("--out is required (or --paper-fig19 with --report DIR)")
+        options = SWEEP_OPTIONS
         reqs = [_sweep_request(args.omega, args.amplitude, args.range_m, args.cycles, args.center)]
     check_output_file(args.out)
     if args.report is not None and args.report.exists() and not args.report.is_dir():
@@ -277,6 +289,8 @@ def run_sweep_cmd(args) -> int:
         except (RunIncomplete, SimulationDiverged) as exc:  # it ran, and failed: not a bad input
             print(f"afm sweep: {exc}", file=sys.stderr)
             return 1
+        except PlanError as exc:  # a size that does not fit where the tip landed: named as the user gave it
+            raise PlanError(in_option_names(str(exc), options)) from None
         runs.append(run)
         h = run.hysteresis
         print(

@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -165,6 +166,35 @@ def test_a_force_setpoint_outside_the_probes_safe_range_is_refused_before_anythi
     assert sim.time_s == 0.0
     with pytest.raises(PlanError, match=message):
         run_plan(paper_design, p, None, sim_default)
+
+
+def test_a_force_phase_at_the_current_delta_f_outside_the_safe_range_faults_instead_of_regulating(
+    paper_design, sim_default
+):
+    """'current' is read when the phase starts: in free space (about 0 Hz) the PID would push the tip toward
+    the repulsive side, deeper than any landing goes; the run retracts with the reason instead."""
+    plan = parse_plan(
+        {
+            "name": "force-from-free-space",
+            "start": "hold",
+            "phases": [
+                {
+                    "name": "hold",
+                    "controller": "c2",
+                    "reference": {"kind": "hold", "value": 0.2e-6},
+                    "exits": [{"when": {"signal": "time_in_phase_s", "op": ">=", "value": 0.05}, "next": "force"}],
+                },
+                {"name": "force", "controller": "force", "setpoint_hz": "current"},
+            ],
+        }
+    )
+    res, summary = run_plan(paper_design, plan, None, sim_default, max_time_s=1.0)
+    assert res.state == "fault", (res.state, res.message)
+    assert re.search(r"phase 'force': its force setpoint 'current' reads -?[0-9.e-]+ Hz, outside the probe's "
+                     r"safe range -0\.4\.\.-0\.1 Hz", res.message), res.message  # fmt: skip
+    ctrl = res.records[:, kn.C_CTRL]
+    assert not np.any(ctrl == kn.CTRL_FORCE)  # never regulated
+    assert res.records[-1, kn.C_REF] == 0.0 and summary["touched"] is False
 
 
 @pytest.mark.parametrize(

@@ -271,8 +271,15 @@ class Supervisor:
         if phase.record:  # keep the latest visit only: an earlier one may be from another coarse position
             self._recorded[name] = []
         if phase.controller == "force":
-            s.switch_to("c2")
             sp = s.delta_f_hz if phase.setpoint_hz == "current" else float(phase.setpoint_hz)
+            lo, hi = s.probe.setpoint_range_hz
+            if not lo <= sp <= hi:  # 'current' only (a value was checked before the run); NaN: a sensor fault
+                self.fault(
+                    f"phase {name!r}: its force setpoint 'current' reads {sp:g} Hz, outside the probe's safe range "
+                    f"{lo:g}..{hi:g} Hz: not regulated there"
+                )
+                return
+            s.switch_to("c2")
             s.set_force_control(True, sp)
             self.retune_for_setpoint(sp)  # the gains for this setpoint, then the integrator for them
             s.bumpless_force_entry()

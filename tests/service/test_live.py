@@ -221,7 +221,13 @@ def test_selector_to_force_control_and_back_is_bumpless(service, op, landed):
     # waits at most 2 s for the record, a loaded machine's may come later
     def recorded() -> bool:
         records = op.get("/api/events", params={"kind": "force_setpoint", "limit": 20}).json()["events"]
-        return any(r["origin"].startswith("operator-1") and "-0.2 Hz" in r["message"] for r in records)
+        return any(
+            r["origin"].startswith("operator-1")
+            and "-0.2 Hz" in r["message"]
+            # and the machine it came from: a client name is whatever a request says
+            and r["detail"]["client_address"] == "127.0.0.1"
+            for r in records
+        )
 
     deadline = time.monotonic() + 30
     while not recorded():

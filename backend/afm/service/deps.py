@@ -124,6 +124,10 @@ class Audit:
         self._request = request
 
     def __call__(self, kind: str, message: str, origin: str, detail: dict | None = None) -> str | None:
+        # the machine the command came from, beside the client name it gave itself (the retract's origin says
+        # both): an incident is traced to a computer, not to a name anyone can send
+        peer = self._request.client
+        detail = {"client_address": peer.host if peer else None, **(detail or {})}
         warning = self._request.app.state.events.record(kind, message, origin, detail)
         if warning is not None:
             self._request.state.warnings = [*getattr(self._request.state, "warnings", []), warning]

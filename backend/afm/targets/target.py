@@ -182,9 +182,10 @@ class TelemetryRing:
     def __init__(self, capacity: int = 1 << 18, columns: tuple[str, ...] = TELEMETRY_COLUMNS):
         self.capacity = capacity
         self.columns = columns
-        # written once here, not only allocated: the first writes of a page the system only promised (a huge
-        # page each 2 MB, zeroed and backed by the hypervisor on first touch) stalled the loop by up to 9 ms
-        # about once a second until it had filled the ring once (some 10 s at 50 kHz)
+        # written once here, not only allocated: memory the system only promised is backed page by page at its
+        # first write (on the development VM most likely 2 MB huge pages, which numpy asks for on large arrays),
+        # and those writes in the loop's tick stalled it by up to 9 ms about once a second until it had filled
+        # the ring once (some 10 s at 50 kHz)
         self._data = np.empty((capacity, len(columns)))
         self._data.fill(0.0)
         self._head = 0  # samples written since start

@@ -41,7 +41,7 @@ from afm.design import load_preset, load_spec, preset_names
 from afm.design.build import spec_actuator
 from afm.errors import ModelFileError
 from afm.model.actuator import actuator_names, default_actuator_path, parse_actuator
-from afm.plans.sweep import detrend
+from afm.plans.sweep import DRIFT_METHOD, detrend
 from afm.simulation.probe import load_probe
 from afm.store import Store
 from afm_shared.schemas import SWEEP_CSV_COLUMNS, ActuatorName, PresetName
@@ -298,7 +298,7 @@ def test_the_sweep_csv_streams_the_same_bytes(tmp_path):
     meta, got = read_sweep_csv(r.text)
     # the bytes the in-memory writer gives for the same record and header
     cols["delta_f_detrended_hz"], drift = detrend(cols["time_s"], cols["z_m"], cols["delta_f_hz"])
-    assert float(meta["drift_removed_hz_per_s"]) == drift
+    assert float(meta["drift_removed_hz_per_s"]) == drift and meta["drift_removed"] == DRIFT_METHOD  # as afm sweep's
     head = {k: v for k, v in meta.items() if k not in ("units",)}
     assert r.text == write_sweep_csv(cols, head)
     assert list(got) == list(SWEEP_CSV_COLUMNS) and got["time_s"].size == 23_456

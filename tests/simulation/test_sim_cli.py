@@ -14,6 +14,7 @@ from afm.cli import main
 from afm.design import default_design_path
 from afm.plans import load_plan
 from afm.plans.runs import RUN_COLUMNS
+from afm.plans.sweep import DRIFT_METHOD, detrend
 from afm_shared.schemas import SweepRequest
 from afm_shared.sweep_csv import read_sweep_csv
 
@@ -110,6 +111,10 @@ def test_sweep_writes_an_approach_retract_csv_with_metadata(tmp_path):
     meta, cols = read_sweep_csv(text)
     assert float(meta["omega_rad_s"]) == 0.5 and float(meta["amplitude_m"]) == 200e-9 and meta["cycles"] == "2"
     assert meta["design"] == "paper" and meta["model"].startswith("actuator 3") and "written" in meta
+    # the drift removed, named as the service's files name it (tests/security/test_work_limits.py)
+    assert meta["drift_removed"] == DRIFT_METHOD
+    rate_back = detrend(cols["time_s"], cols["z_m"], cols["delta_f_hz"])[1]  # from the rounded columns
+    assert float(meta["drift_removed_hz_per_s"]) == pytest.approx(rate_back, rel=1e-5), rate_back
     assert float(meta["threshold_z_m"]) > float(meta["detection_z_m"]) > 0
     n = cols["time_s"].size
     rate = float(meta["record_rate_hz"])

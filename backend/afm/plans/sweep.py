@@ -211,6 +211,10 @@ def cycles(t: np.ndarray, omega_rad_s: float) -> np.ndarray:
     return np.floor((t - t[0]) * omega_rad_s / (2 * math.pi) + 1e-9).astype(int) if t.size else t.astype(int)
 
 
+#: what :func:`detrend` does, in the words of a sweep CSV's ``drift_removed`` (the service's files and afm sweep's)
+DRIFT_METHOD = "linear detrend of Delta-f fitted on the farthest 30 % of positions"
+
+
 def detrend(t: np.ndarray, z: np.ndarray, df: np.ndarray, far_fraction: float = 0.3) -> tuple[np.ndarray, float]:
     """Remove the slow drift of Delta-f: a straight line in time fitted where the tip is farthest.
 
@@ -601,9 +605,9 @@ def run_sweep(sim, req: SweepRequest, threshold_z_m: float | None, detection_z_m
         "threshold_z_m": threshold_z_m,
         "start_time_s": started,
         "written": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
-        "drift_removed": "linear detrend of Delta-f fitted on the farthest 30 % of positions"
-        if req.detrend
-        else "none",
+        "drift_removed": DRIFT_METHOD if req.detrend else "none",
+        # the rate removed, under the key of the service's files: one reader for both
+        "drift_removed_hz_per_s": detrend(cols["time_s"], cols["z_m"], cols["delta_f_hz"])[1] if req.detrend else 0.0,
         "max_slope_hz_per_m": slopes.max_slope_hz_per_m,
         "loop_area_hz_m": area,
         "touch_gap_m": touch,

@@ -12,7 +12,7 @@ from fastapi import HTTPException, Path, Request, Response
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import StreamingResponse
 
-from afm.plans.sweep import drift_line, remove_drift
+from afm.plans.sweep import DRIFT_METHOD, drift_line, remove_drift
 from afm.service.deps import OperatorDep, SettingsDep, StoreDep, TargetDep
 from afm.service.live import SweepRecorder
 from afm.service.methods import link_to
@@ -111,7 +111,8 @@ def sweep_csv(sweep_id: SweepId, store: StoreDep) -> Response:
         "design_id": rec.design_id, "model": rec.model_desc,
         **{k: v for k, v in rec.params.items()},
         "start_time": dt.datetime.fromtimestamp(rec.created_at, dt.UTC).isoformat(timespec="seconds"),
-        "drift_removed_hz_per_s": drift, **{k: v for k, v in rec.summary.items()},
+        "drift_removed": DRIFT_METHOD, "drift_removed_hz_per_s": drift,  # as afm sweep's files say it
+        **{k: v for k, v in rec.summary.items()},
     }  # fmt: skip
 
     def lines() -> Iterator[bytes]:  # run on the thread pool by StreamingResponse, one chunk at a time

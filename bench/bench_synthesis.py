@@ -7,9 +7,12 @@ points and ``step_info`` (5 % band).
 
 from __future__ import annotations
 
+import collections
+import time
+
 import control
 import numpy as np
-from common import timed, write
+from common import counting, timed, write
 
 from afm.analysis import step_analysis
 from afm.design import controller_from_doc, load_design, load_preset, models_from_doc, run_design
@@ -26,6 +29,41 @@ def python_control_analysis(grid, ctl) -> list[dict]:
     return out
 
 
+def eigenvalue_work() -> dict:
+    """One paper-preset design, with the seconds it spends in LAPACK's eigenvalue solver counted.
+
+    The search checks every candidate it scores for stability on the corner models of the box, in
+    continuous time and as implemented (discrete time, the true delay), and the survivors on the whole
+    grid: eigenvalues of stacks of 12x12 to 29x29 closed loops, solved by LAPACK (``numpy.linalg.eigvals``,
+    the only eigenvalue solver the design calls for them). That time is not the bookkeeping's: no rewrite
+    of the objective's code takes it away, only a search that scores fewer candidates (another search,
+    another design). It bounds this design from below.
+
+    Returns
+    -------
+    dict
+        ``design_s`` the design's wall time with the counting on (a few microseconds per call more),
+        ``eigvals_s`` and ``eigvals_calls`` the time and calls inside the solver, ``by_shape`` the
+        same per stack shape (``"36x25x25"``: 36 matrices of 25x25 in one call), most time first.
+    """
+    solver = np.linalg.eigvals
+    seconds: collections.Counter = collections.Counter()
+    calls: collections.Counter = collections.Counter()
+    np.linalg.eigvals = counting(solver, lambda a: "x".join(str(n) for n in np.shape(a)), seconds, calls)
+    try:
+        t0 = time.perf_counter()
+        run_design(load_preset("paper"))
+        design_s = time.perf_counter() - t0
+    finally:
+        np.linalg.eigvals = solver
+    return {
+        "design_s": design_s,
+        "eigvals_s": sum(seconds.values()),
+        "eigvals_calls": sum(calls.values()),
+        "by_shape": {k: {"s": v, "calls": calls[k]} for k, v in seconds.most_common()},
+    }
+
+
 def main(quick: bool = False) -> dict:
     doc = load_design()
     grid = models_from_doc(doc)
@@ -39,6 +77,7 @@ def main(quick: bool = False) -> dict:
         "step_analysis_90_models": ours,
         "python_control_step_analysis_90_models": peer,
         "analysis_speedup_vs_python_control": peer["median_s"] / ours["median_s"],
+        "paper_preset_eigenvalue_work": eigenvalue_work(),
     }
     write("synthesis", res)
     return res

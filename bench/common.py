@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import platform
@@ -21,6 +22,26 @@ def timed(fn: Callable[[], object], repeat: int) -> dict:
         fn()
         times.append(time.perf_counter() - t0)
     return {"median_s": statistics.median(times), "min_s": min(times), "max_s": max(times), "runs": repeat}
+
+
+def counting(fn: Callable, label, seconds: dict, calls: dict) -> Callable:
+    """``fn``, adding its wall time to ``seconds[key]`` and one to ``calls[key]`` at every call.
+
+    ``key`` is ``label(*args)`` when ``label`` is callable (e.g. the shape of an argument), else ``label``;
+    ``seconds`` and ``calls`` are counters (``collections.Counter``).
+    """
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        t0 = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            key = label(*args) if callable(label) else label
+            seconds[key] += time.perf_counter() - t0
+            calls[key] += 1
+
+    return wrapper
 
 
 def machine() -> dict:

@@ -9,10 +9,10 @@ A diagnostic, not a benchmark: the wrappers add their own small cost.
 from __future__ import annotations
 
 import collections
-import functools
 import time
 
 import numpy as np
+from common import counting
 
 import afm.synthesis.robustify as rb
 from afm.design import load_preset, run_design
@@ -22,17 +22,7 @@ CALLS: collections.Counter = collections.Counter()
 
 
 def _timed(label, fn):
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        t0 = time.perf_counter()
-        try:
-            return fn(*args, **kwargs)
-        finally:
-            key = label(*args) if callable(label) else label
-            SECONDS[key] += time.perf_counter() - t0
-            CALLS[key] += 1
-
-    return wrapper
+    return counting(fn, label, SECONDS, CALLS)
 
 
 def main() -> None:

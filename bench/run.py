@@ -53,6 +53,14 @@ def main() -> None:
     say(f"- analysis speed-up vs python-control (same run): {s['analysis_speedup_vs_python_control']:.0f}x")
     design_ratio = s["paper_preset_end_to_end"]["median_s"] / s["python_control_step_analysis_90_models"]["median_s"]
     say(f"- the paper preset's design against one python-control 90-model analysis (same run): {design_ratio:.1f}x")
+    ev, peer_s = s["paper_preset_eigenvalue_work"], s["python_control_step_analysis_90_models"]["median_s"]
+    shapes = ", ".join(f"{k} {v['s']:.2f} s in {v['calls']} calls" for k, v in list(ev["by_shape"].items())[:3])
+    say(
+        f"- what bounds the design instead: its candidates' stability checks, LAPACK's eigenvalues "
+        f"{ev['eigvals_s']:.2f} s of {ev['design_s']:.2f} s ({ev['eigvals_calls']} calls; {shapes}), alone "
+        f"{ev['eigvals_s'] / peer_s:.1f}x one python-control analysis: a floor for this search, which only "
+        "scoring fewer candidates lowers"
+    )
     say(
         f"- simulation: real-time factor {m['real_time_factor']:.0f}x; speed-up vs python-control "
         f"{m['speedup_vs_python_control']:.0f}x; {m['per_sample_s'] * 1e9:.0f} ns per sample, "

@@ -138,7 +138,8 @@ COSMETIC = {
         {"reason": "operator"},
         "sanitised to 'lab-pc_alice'",
     ),
-    "non-ASCII client name": ({"X-AFM-Client": "José".encode()}, None, "sanitised"),
+    # quoted as sent (UTF-8), not as the server's Latin-1 decoding of its bytes ('JosÃ©'), one '_' a character
+    "non-ASCII client name": ({"X-AFM-Client": "José".encode()}, None, "X-AFM-Client 'José' sanitised to 'Jos_'"),
     "client name over 64 characters": ({"X-AFM-Client": "a" * 80}, None, "sanitised"),
     "reason over 200 characters": ({}, {"reason": "r" * 300}, "cut to 200"),
     "reason null": ({}, {"reason": None}, "'reason' is not a string"),

@@ -45,16 +45,36 @@ RETRACT_BODY_SCHEMA: dict[str, Any] = {
 }
 
 
+def _as_sent(raw: str) -> str:
+    """A header value as its client wrote it.
+
+    The server hands header bytes over as Latin-1 (HTTP's own rule); browsers and scripts send UTF-8, so
+    ``José`` arrives as ``JosÃ©``. Decoded again as UTF-8 where that is what it was; kept as it came otherwise.
+
+    >>> _as_sent("José".encode().decode("latin-1")), _as_sent("caf\xe9")
+    ('José', 'café')
+    """
+    try:
+        return raw.encode("latin-1").decode("utf-8")
+    except UnicodeError:  # not Latin-1 text, or not UTF-8 bytes: as it came
+        return raw
+
+
 def sanitise_client_name(raw: str | None) -> tuple[str, str | None]:
     """A client name that follows the ``X-AFM-Client`` rules, and a note if ``raw`` had to be changed.
 
+    ``raw`` is the header as the server decoded it (Latin-1); the note quotes it as the client sent it.
+
     >>> sanitise_client_name("lab-pc/alice")
     ('lab-pc_alice', "X-AFM-Client 'lab-pc/alice' sanitised to 'lab-pc_alice'")
+    >>> sanitise_client_name("José".encode().decode("latin-1"))
+    ('Jos_', "X-AFM-Client 'José' sanitised to 'Jos_'")
     >>> sanitise_client_name(None)
     ('anonymous', None)
     """
     if raw is None or raw == "":
         return "anonymous", None
+    raw = _as_sent(raw)
     name = _NAME_BAD.sub("_", raw)[:NAME_MAX].strip()
     if not name or not name[0].isalnum():
         name = "client-" + name if name else "anonymous"

@@ -34,6 +34,7 @@ from pathlib import Path
 from urllib.parse import urlsplit
 
 from afm_shared.paths import operator_token_file
+from afm_shared.schemas.loop import TELEMETRY_RATE_MAX_HZ, TELEMETRY_RATE_MIN_HZ
 
 from .app import UIConfig, UIError, serve_ui
 
@@ -95,6 +96,16 @@ def _positive(text: str) -> float:
     return value
 
 
+def _telemetry_rate(text: str) -> float:
+    """A rate the backend's telemetry serves (it refuses any other with a 422, and the UI would retry for ever)."""
+    value = _positive(text)
+    if not TELEMETRY_RATE_MIN_HZ <= value <= TELEMETRY_RATE_MAX_HZ:
+        raise argparse.ArgumentTypeError(
+            f"must be from {TELEMETRY_RATE_MIN_HZ:g} to {TELEMETRY_RATE_MAX_HZ:g} samples per second, got {text!r}"
+        )
+    return value
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str):  # exit 2 like the backend's CLI, without a traceback
         self.print_usage(sys.stderr)
@@ -129,7 +140,7 @@ def build_parser(prog: str = "afm-ui") -> argparse.ArgumentParser:
         "Loopback names and --host are always allowed",
     )
     p.add_argument(
-        "--rate", type=_positive, default=1000.0, metavar="HZ", help="telemetry samples per second (default 1000)"
+        "--rate", type=_telemetry_rate, default=1000.0, metavar="HZ", help="telemetry samples per second (default 1000)"
     )
     p.add_argument("--window", type=_positive, default=10.0, metavar="S", help="rolling plot window (default 10 s)")
     p.add_argument("--log-level", default="warning", choices=("debug", "info", "warning", "error"))

@@ -89,10 +89,11 @@ def test_json_and_binary_clients_read_the_same_samples_from_the_live_loop(servic
     [
         ("rate_hz=1000&encoding=xml", "encoding must be one of json, binary, got 'xml'"),
         # a bare 403 with an empty body before: the query's own validation, which a WebSocket route cannot explain
-        ("rate_hz=abc", "rate_hz must be a number of samples per second in (0, 50000], got 'abc'"),
-        ("rate_hz=0", "rate_hz must be a number of samples per second in (0, 50000], got '0'"),
-        ("rate_hz=nan", "rate_hz must be a number of samples per second in (0, 50000], got 'nan'"),
-        ("rate_hz=50001", "rate_hz must be a number of samples per second in (0, 50000], got '50001'"),
+        ("rate_hz=abc", "rate_hz must be a number of samples per second from 0.001 to 50000, got 'abc'"),
+        ("rate_hz=0", "rate_hz must be a number of samples per second from 0.001 to 50000, got '0'"),
+        ("rate_hz=nan", "rate_hz must be a number of samples per second from 0.001 to 50000, got 'nan'"),
+        ("rate_hz=50001", "rate_hz must be a number of samples per second from 0.001 to 50000, got '50001'"),
+        ("rate_hz=1e-300", "rate_hz must be a number of samples per second from 0.001 to 50000, got '1e-300'"),
     ],
 )
 def test_a_bad_query_is_refused_before_the_upgrade_naming_the_problem(service, query, detail):

@@ -53,11 +53,12 @@ def test_the_data_folder_is_found_as_the_backend_finds_it(tmp_path):
 def test_options_and_their_validation(capsys):
     args = build_parser().parse_args(["--backend", "http://b:1/", "--port", "9000", "--token-file", "t"])
     assert (args.backend, args.port, args.token_file) == ("http://b:1", 9000, Path("t"))
-    for bad in (["--port", "0"], ["--backend", "ftp://x"], ["--rate", "-1"]):
+    for bad in (["--port", "0"], ["--backend", "ftp://x"], ["--rate", "-1"], ["--rate", "1e-300"], ["--rate", "6e4"]):
         with pytest.raises(SystemExit) as info:
             build_parser().parse_args(bad)
         assert info.value.code == 2
-    assert "error" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "error" in err and "--rate: must be from 0.001 to 50000 samples per second, got '6e4'" in err
 
 
 def test_a_busy_port_is_refused_instead_of_silently_moving():

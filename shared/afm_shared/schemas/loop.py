@@ -321,8 +321,13 @@ class StateMsg(_Msg):
     state: LoopState
 
 
+#: the telemetry rates a client may ask for (samples per second): from one sample every 1000 s to the loop's own
+TELEMETRY_RATE_MIN_HZ = 1e-3
+TELEMETRY_RATE_MAX_HZ = 50_000.0
+
+
 class TelemetryConfig(_Msg, InputModel):
     """Client -> server on ``/ws/telemetry``: change the rate (entries per second)."""
 
     type: Literal["config"] = "config"
-    rate_hz: float = Field(gt=0, le=50000)
+    rate_hz: float = Field(ge=TELEMETRY_RATE_MIN_HZ, le=TELEMETRY_RATE_MAX_HZ)

@@ -43,6 +43,7 @@ from pydantic import ValidationError
 
 from afm.service.fanout import FRAME_PERIOD_S, fanout_for
 from afm_shared.schemas import StateMsg, TelemetryConfig, TelemetryHello
+from afm_shared.schemas.loop import TELEMETRY_RATE_MAX_HZ, TELEMETRY_RATE_MIN_HZ
 
 router = APIRouter(tags=["telemetry"])
 
@@ -64,13 +65,16 @@ ENCODINGS = ("json", "binary")
 
 
 def _decimation(loop_rate: float, rate_hz: float) -> int:
-    return max(1, round(loop_rate / max(rate_hz, 1e-3)))
+    return max(1, round(loop_rate / rate_hz))  # rate_hz validated: >= TELEMETRY_RATE_MIN_HZ
 
 
 @router.websocket("/ws/telemetry")
 async def telemetry(
     ws: WebSocket,
-    rate_hz: str = Query("1000", description="samples per second to send, at most 50000 (the loop's rate)"),
+    rate_hz: str = Query(
+        "1000",
+        description=f"samples per second to send, {TELEMETRY_RATE_MIN_HZ:g} to {TELEMETRY_RATE_MAX_HZ:g} (the loop's)",
+    ),
     encoding: str = Query("json", description="samples frames as JSON text (`json`) or binary (`binary`)"),
 ) -> None:
     # both refused here, not by the query's validation: a WebSocket route's says 403 and nothing else
@@ -79,7 +83,8 @@ async def telemetry(
         return
     rate = _rate(rate_hz)
     if rate is None:
-        await _refuse(ws, f"rate_hz must be a number of samples per second in (0, 50000], got {rate_hz[:40]!r}", 422)
+        await _refuse(ws, f"rate_hz must be a number of samples per second from {TELEMETRY_RATE_MIN_HZ:g} to "
+                          f"{TELEMETRY_RATE_MAX_HZ:g}, got {rate_hz[:40]!r}", 422)  # fmt: skip
         return
     state = ws.app.state
     cap = state.settings.max_telemetry_clients
@@ -108,7 +113,8 @@ def _rate(text: str) -> float | None:
         rate = float(text)
     except ValueError:
         return None
-    return rate if 0 < rate <= 50000 else None  # NaN fails both
+    # below the least rate, a client asking 1e-300 was served 0.001 without a word; NaN fails both
+    return rate if TELEMETRY_RATE_MIN_HZ <= rate <= TELEMETRY_RATE_MAX_HZ else None
 
 
 async def _refuse(ws: WebSocket, reason: str, status: int = 503) -> None:

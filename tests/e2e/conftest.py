@@ -302,7 +302,9 @@ def _chromium_context(driver, chromium: Path, profile: Path, request: pytest.Fix
         viewport=VIEWPORT,
         accept_downloads=True,
     )
-    context.set_default_timeout(30_000)
+    # an action (a click) waits for the page to take it: a loaded machine's software-rendered page has taken over
+    # 30 s to (the click on "Show 3D view", with the suite and two more test runs on two cores)
+    context.set_default_timeout(120_000)
     try:
         yield context
         if _failed(request):  # what the operator saw when it went wrong

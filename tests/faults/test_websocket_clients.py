@@ -154,6 +154,7 @@ MALFORMED = [
     pytest.param('{"rate_hz": "fast"}', "rate_hz", id="wrong-type"),
     pytest.param('{"rate_hz": 100, "colour": "red"}', "colour", id="unknown-field"),
     pytest.param('{"rate_hz": -5}', "rate_hz", id="out-of-range"),
+    pytest.param('{"rate_hz": 1e-300}', "rate_hz", id="below-the-least-rate"),
     pytest.param('{"rate_hz": NaN}', "rate_hz", id="nan"),
     pytest.param('{"type": "land"}', "type", id="wrong-message-type"),
     pytest.param("[1, 2, 3]", "not a telemetry config", id="json-array"),
@@ -383,8 +384,10 @@ def test_the_service_is_healthy_after_all_that(service):
     h = httpx.get(f"{service.url}/api/health").json()
     assert h["status"] == "ok" and h["target_online"], h
     t1 = loop_time(service)
-    time.sleep(0.3)
-    assert loop_time(service) > t1 + 0.1
+    deadline = time.monotonic() + 60  # the simulated time moves on: waited for, not timed (a loaded machine)
+    while loop_time(service) <= t1 + 0.1:
+        assert time.monotonic() < deadline, "the loop stopped"
+        time.sleep(0.05)
 
     async def one_stream():
         async with connect(ws_url(service)) as ws:

@@ -291,10 +291,13 @@ def test_the_loop_runs_on_after_the_fuzzing(service):
     with service.client(CLIENT) as c:
         h = c.get("/api/health").json()
         assert h["status"] == "ok" and h["target_online"], h
+        # the simulated time moves on: waited for, not timed (a loaded machine may hold the loop back a while,
+        # which its deadline misses count; 0.3 s of wall time once gave less than 0.1 s of simulated time)
         t1 = c.get("/api/loop").json()["time_s"]
-        time.sleep(0.3)
-        t2 = c.get("/api/loop").json()["time_s"]
-        assert t2 > t1 + 0.1, (t1, t2)  # paced to real time
+        deadline = time.monotonic() + 60
+        while (t2 := c.get("/api/loop").json()["time_s"]) <= t1 + 0.1:
+            assert time.monotonic() < deadline, f"the loop stopped: simulated time {t1} s, then {t2} s over 60 s"
+            time.sleep(0.05)
         # the safety stop is always accepted, and the service still grants control
         assert c.post("/api/loop/retract", json={"reason": "end of fuzzing"}).json()["accepted"]
         assert c.post("/api/lease").json()["holder"] == CLIENT

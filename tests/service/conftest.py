@@ -173,6 +173,21 @@ def wait_loop(client: httpx.Client, until, timeout_s: float = 60.0) -> dict:
         time.sleep(0.1)
 
 
+def post_once_online(client: httpx.Client, path: str, json: dict, timeout_s: float = 60.0) -> httpx.Response:
+    """``POST path``, again once the target is back each time it answers that the target is offline (503).
+
+    A loop process's link drops when the backend is silent for 0.5 s (the emulator then holds its tip
+    retracted) and comes back by itself: on a loaded machine that may happen at any moment, and the 503 naming
+    the offline target is then the right answer, not the one the test is about.
+    """
+    deadline = time.monotonic() + timeout_s
+    while True:
+        r = client.post(path, json=json)
+        if r.status_code != 503 or "offline" not in r.text or time.monotonic() > deadline:
+            return r
+        wait_loop(client, lambda s: s.get("target_online"), max(deadline - time.monotonic(), 1.0))
+
+
 def wait_job(client: httpx.Client, job_id: str, timeout_s: float = 120, until=TERMINAL.__contains__) -> list[dict]:
     """Poll a job until ``until(state)``; returns every answer seen (the last one satisfies it)."""
     seen = []

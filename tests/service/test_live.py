@@ -23,7 +23,7 @@ import websockets
 from afm_shared.schemas import SweepRequest
 from afm_shared.sweep_csv import read_sweep_csv
 from tests.aio import run_in_own_loop
-from tests.service.conftest import SIM_SPEED, serve_cli, serve_in_thread, wait_loop
+from tests.service.conftest import SIM_SPEED, post_once_online, serve_cli, serve_in_thread, wait_loop
 
 pytestmark = [pytest.mark.xdist_group("live"), pytest.mark.slow]
 
@@ -266,7 +266,7 @@ def test_a_design_the_loop_could_not_hold_is_refused_and_the_loop_keeps_its_own(
     with serve() as svc, svc.client("operator-1") as op:
         svc.app.state.store.designs.add("wrong-sign", dumps_design(doc), DesignMeta.of(doc), "job")  # as a job would
         wait_loop(op, lambda s: s.get("mode") == "retracted", 60)
-        r = op.post("/api/loop/design", json={"design_id": "wrong-sign"})
+        r = post_once_online(op, "/api/loop/design", {"design_id": "wrong-sign"})
         assert r.status_code == 409, r.text
         assert re.match(WRONG_SIGN_REFUSAL, r.json()["detail"]), r.json()
         st = op.get("/api/loop").json()

@@ -138,6 +138,7 @@ def dashboard(tmp_path):
 def test_the_dashboards_one_time_link_logs_in_one_tab_once(dashboard, browser, other_browser):
     proc, link, backend_url = dashboard
     assert "Other tabs watch until they log in" in proc.output()
+    assert proc.output().count(link) == 1, proc.output()  # the link once, in the banner
     health = httpx.get(f"{backend_url}/api/health", timeout=10).json()
     assert health["loop_process"] is True and health["target_address"].startswith("127.0.0.1:"), health
     first = OperatorPage.open(browser, link)

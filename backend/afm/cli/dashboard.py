@@ -39,11 +39,14 @@ def register(sub) -> None:
     p.set_defaults(run=run_dashboard_cmd)
 
 
-def _wait_url(proc: subprocess.Popen, pattern: str, timeout_s: float) -> str:
+def _wait_url(proc: subprocess.Popen, pattern: str, timeout_s: float, echo_match: bool = True) -> str:
+    """The first match of ``pattern`` in the child's output, echoing the lines read (the match's too, if asked)."""
     deadline = time.monotonic() + timeout_s
     for line in proc.stdout:
-        sys.stdout.write(line)
-        if m := re.search(pattern, line):
+        m = re.search(pattern, line)
+        if m is None or echo_match:
+            sys.stdout.write(line)
+        if m:
             return m[1]
         if time.monotonic() > deadline:
             break
@@ -87,7 +90,8 @@ def run_dashboard_cmd(args) -> int:
         )
         procs.append(ui)
         ui_url = _wait_url(ui, r"(http://\S+:\d+)", 60)
-        link = _wait_url(ui, r"one-time login link .*: (http://\S+)", 30)
+        # not echoed: the banner below gives it, once (it was printed twice)
+        link = _wait_url(ui, r"one-time login link .*: (http://\S+)", 30, echo_match=False)
         print(
             f"\nAFM dashboard ready (service {url}, UI {ui_url}). Ctrl-C stops both.\n"
             f"Open this one-time link to operate (it logs in the first tab that opens it, then is spent):\n"

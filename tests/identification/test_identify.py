@@ -156,6 +156,21 @@ def test_a_saturated_record_is_refused_naming_the_limit(tmp_path):
         read_record(clipped)
 
 
+def test_a_hysteresis_record_that_dwells_where_its_ramps_turn_is_not_taken_for_a_clipped_one(tmp_path):
+    # ramps up and down between the same extremes; at each turn the position holds a while (the play of the
+    # hysteresis) on its last quantised level: more often there than on the next level, as a clip would be
+    step = 1e-9
+    ramp = np.arange(0, 600) * step
+    turn = np.full(40, ramp[-1])
+    z = np.concatenate([np.concatenate([ramp, turn, ramp[::-1]]) for _ in range(3)])
+    t = np.arange(z.size) * 1e-4
+    u = np.interp(t, [0, t[-1]], [0.0, 1.0])
+    record = read_record(write_record(tmp_path / "hysteresis.csv", "hysteresis", "stage 1", t, u, z))
+    assert record.experiment == "hysteresis" and record.z_m.max() == ramp[-1]
+    with pytest.raises(IdentificationError, match="saturated record"):  # the same samples as a dynamics record
+        read_record(write_record(tmp_path / "dynamics.csv", "dynamics", "stage 1", t, u, z))
+
+
 @pytest.mark.parametrize(
     ("text", "message"),
     [

@@ -147,14 +147,19 @@ def read_record(path: str | Path) -> Record:
             f"record {p}: time_s must increase by one sampling period (jitter at most {MAX_JITTER:.0%}); "
             f"steps range {dt.min():.3g} .. {dt.max():.3g} s"
         )
-    _check_not_clipped(p, z)
+    if experiment == "dynamics":
+        # a hysteresis record's ramps turn at the same extremes again and again, where the play of the hysteresis
+        # holds the position a while after the voltage turned: a pile-up on its last levels by design (seen: 1.9
+        # times the next level's count over TCP), not a clip. The trend this check needs holds for the multisine.
+        _check_not_clipped(p, z)
     return Record(str(p), experiment, stage, t, u, z, meta)
 
 
 def _check_not_clipped(p: Path, z: np.ndarray) -> None:
     """Refuse a record whose position piles up at its extreme: a clipped record.
 
-    A quantised sensor dwells on every level it passes. Under a multisine,
+    Applied to the dynamics record only (see :func:`read_record`). A quantised sensor dwells on every level
+    it passes. Under a multisine,
     chirp or noise the levels are visited less and less often towards the
     extremes; a clipped record breaks that trend with a pile-up on its last
     level (the stage or the sensor at a limit). (A pure sine dwells longest

@@ -39,7 +39,7 @@ from websockets.uri import parse_uri
 from afm.service.routers import telemetry
 from afm.targets.sim import SimTarget
 from tests.aio import run_in_own_loop
-from tests.service.conftest import serve_cli
+from tests.service.conftest import serve_cli, wait_loop
 
 pytestmark = [pytest.mark.xdist_group("ws-faults"), pytest.mark.slow]
 
@@ -384,10 +384,8 @@ def test_the_service_is_healthy_after_all_that(service):
     h = httpx.get(f"{service.url}/api/health").json()
     assert h["status"] == "ok" and h["target_online"], h
     t1 = loop_time(service)
-    deadline = time.monotonic() + 60  # the simulated time moves on: waited for, not timed (a loaded machine)
-    while loop_time(service) <= t1 + 0.1:
-        assert time.monotonic() < deadline, "the loop stopped"
-        time.sleep(0.05)
+    with httpx.Client(base_url=service.url) as c:  # the simulated time moves on: waited for, not timed
+        wait_loop(c, lambda s: s["time_s"] > t1 + 0.1, 60)
 
     async def one_stream():
         async with connect(ws_url(service)) as ws:

@@ -30,7 +30,6 @@ import collections
 import itertools
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import httpx
@@ -47,7 +46,7 @@ from schemathesis.specs.openapi.checks import (
     unsupported_method,
 )
 
-from tests.service.conftest import serve_cli
+from tests.service.conftest import serve_cli, wait_loop
 
 pytestmark = [pytest.mark.xdist_group("fuzz-openapi"), pytest.mark.slow]
 
@@ -294,10 +293,7 @@ def test_the_loop_runs_on_after_the_fuzzing(service):
         # the simulated time moves on: waited for, not timed (a loaded machine may hold the loop back a while,
         # which its deadline misses count; 0.3 s of wall time once gave less than 0.1 s of simulated time)
         t1 = c.get("/api/loop").json()["time_s"]
-        deadline = time.monotonic() + 60
-        while (t2 := c.get("/api/loop").json()["time_s"]) <= t1 + 0.1:
-            assert time.monotonic() < deadline, f"the loop stopped: simulated time {t1} s, then {t2} s over 60 s"
-            time.sleep(0.05)
+        wait_loop(c, lambda s: s["time_s"] > t1 + 0.1, 60)
         # the safety stop is always accepted, and the service still grants control
         assert c.post("/api/loop/retract", json={"reason": "end of fuzzing"}).json()["accepted"]
         assert c.post("/api/lease").json()["holder"] == CLIENT

@@ -15,9 +15,12 @@ import sys
 import numpy as np
 import pytest
 
+from afm.design import load_design
 from afm.identification import IdentificationError, identify, read_record, read_records
+from afm.identification.experiments import run_on_simulator
 from afm.identification.records import write_record
 from afm.model.actuator import load_actuator, parse_actuator
+from afm.simulation.config import load_sim_config
 
 from .truth import HiddenActuator, dynamics_record, hysteresis_record
 
@@ -156,19 +159,43 @@ def test_a_saturated_record_is_refused_naming_the_limit(tmp_path):
         read_record(clipped)
 
 
+def _play(u: np.ndarray, half_width_v: float) -> np.ndarray:
+    """The play operator: the output follows the voltage only once it is more than the half width away."""
+    out = np.empty_like(u)
+    held = u[0]
+    for k, v in enumerate(u):
+        held = min(max(held, v - half_width_v), v + half_width_v)
+        out[k] = held
+    return out
+
+
 def test_a_hysteresis_record_that_dwells_where_its_ramps_turn_is_not_taken_for_a_clipped_one(tmp_path):
-    # ramps up and down between the same extremes; at each turn the position holds a while (the play of the
-    # hysteresis) on its last quantised level: more often there than on the next level, as a clip would be
-    step = 1e-9
-    ramp = np.arange(0, 600) * step
-    turn = np.full(40, ramp[-1])
-    z = np.concatenate([np.concatenate([ramp, turn, ramp[::-1]]) for _ in range(3)])
+    # triangles between the same extremes; at each turn the position holds its last quantised level while the voltage
+    # goes back through the play: far more often there than on the next level, as a clip would be
+    u = np.concatenate([np.linspace(0.0, 10.0, 1000), np.linspace(10.0, 0.0, 1000)] * 3)
+    z = np.round(20e-9 * _play(u, 0.5) / 1e-9) * 1e-9
     t = np.arange(z.size) * 1e-4
-    u = np.interp(t, [0, t[-1]], [0.0, 1.0])
     record = read_record(write_record(tmp_path / "hysteresis.csv", "hysteresis", "stage 1", t, u, z))
-    assert record.experiment == "hysteresis" and record.z_m.max() == ramp[-1]
+    assert record.experiment == "hysteresis" and record.z_m.max() == z.max()
     with pytest.raises(IdentificationError, match="saturated record"):  # the same samples as a dynamics record
         read_record(write_record(tmp_path / "dynamics.csv", "dynamics", "stage 1", t, u, z))
+    # clipped, the position stays on its last level while the voltage still rises towards the turn: refused
+    clipped = write_record(tmp_path / "clipped.csv", "hysteresis", "stage 1", t, u, np.minimum(z, 150e-9))
+    with pytest.raises(IdentificationError, match=r"z_m stays at 1\.5e-07 m while u_v goes on rising by 2\.\d+ V"):
+        read_record(clipped)
+
+
+def test_the_simulated_instruments_hysteresis_record_passes_and_refused_once_clipped_at_either_end(tmp_path):
+    records, _ = run_on_simulator(load_sim_config(), load_design(), tmp_path)
+    (h,) = [r for r in records if r.experiment == "hysteresis"]  # read back and checked: it passed
+    lo, hi = h.z_m.min(), h.z_m.max()
+    for name, z, way in (
+        ("top", np.minimum(h.z_m, lo + 0.9 * (hi - lo)), "rising"),
+        ("bottom", np.maximum(h.z_m, lo + 0.1 * (hi - lo)), "falling"),
+    ):
+        p = write_record(tmp_path / f"{name}.csv", "hysteresis", h.stage, h.time_s, h.u_v, z)
+        with pytest.raises(IdentificationError, match=f"while u_v goes on {way} by .* saturated record"):
+            read_record(p)
 
 
 @pytest.mark.parametrize(

@@ -43,6 +43,11 @@ MAX_JITTER = 0.01
 #: often as at the level next to it (when the levels before were visited less and less), is clipped
 MAX_CLIPPED_FRACTION = 0.01
 CLIPPED_PILE_UP = 1.5
+#: a hysteresis record whose position stays on its extreme level while the voltage goes on towards that extreme by
+#: more than this many levels' worth (at the record's mean slope) is clipped. The simulator's records rise by at most
+#: 0.21 of a level there (the quantised position reaches its last level just before the ramp turns; nine records:
+#: the default stage and two others, three seeds each); the same records clipped at 90 % of their span, 10.7-26.5
+CLIPPED_RISE_LEVELS = 2.0
 
 
 class IdentificationError(AFMError):
@@ -152,6 +157,8 @@ def read_record(path: str | Path) -> Record:
         # holds the position a while after the voltage turned: a pile-up on its last levels by design (seen: 1.9
         # times the next level's count over TCP), not a clip. The trend this check needs holds for the multisine.
         _check_not_clipped(p, z)
+    else:
+        _check_follows_the_drive(p, u, z)
     return Record(str(p), experiment, stage, t, u, z, meta)
 
 
@@ -177,6 +184,48 @@ def _check_not_clipped(p: Path, z: np.ndarray) -> None:
                 f"{n_end / n_next:.1f} times as often as at the next level (the sensor or the stage at a "
                 "limit): a saturated record cannot be fitted; measure again inside the range"
             )
+
+
+def _check_follows_the_drive(p: Path, u: np.ndarray, z: np.ndarray) -> None:
+    """Refuse a hysteresis record whose position stays at an extreme while the voltage pushes on past it: clipped.
+
+    Where a hysteresis record's ramps turn, the position holds its last level while the voltage goes *back* (the
+    play of the hysteresis), as often as the ramps turn; at a clip (the sensor or the stage at a limit) it holds
+    while the voltage goes on *towards* the extreme. So each stretch of consecutive samples on the highest level
+    (the lowest) is measured by how far the voltage rose (fell) during it, in levels' worth at the record's mean
+    slope, span of the position over span of the voltage.
+
+    Examples
+    --------
+    >>> u = np.concatenate([np.linspace(0.0, 10.0, 500), np.linspace(10.0, 0.0, 500)])
+    >>> z = np.round(u * 20e-9 / 1e-9) * 1e-9  # 20 nm/V, quantised to 1 nm
+    >>> _check_follows_the_drive(Path("r.csv"), u, z)  # turns at both ends: not a clip
+    >>> try:
+    ...     _check_follows_the_drive(Path("r.csv"), u, np.minimum(z, 150e-9))  # clipped at 150 nm
+    ... except IdentificationError as e:
+    ...     print(str(e).split(": ")[1])
+    z_m stays at 1.5e-07 m while u_v goes on rising by 2.51 V (37.6 levels' worth)
+    """
+    levels = np.unique(z)
+    span_u = float(u.max() - u.min())
+    if levels.size < 2 or span_u <= 0.0:
+        which = "z_m" if levels.size < 2 else "u_v"
+        raise IdentificationError(f"record {p}: {which} never changes: nothing was excited or measured")
+    slope = (levels[-1] - levels[0]) / span_u
+    top = (levels[-1], levels[-1] - levels[-2], 1.0, "rising")
+    bottom = (levels[0], levels[1] - levels[0], -1.0, "falling")
+    for end, step, sign, way in (top, bottom):
+        at = np.flatnonzero(z == end)
+        breaks = np.flatnonzero(np.diff(at) > 1)
+        for first, last in zip(np.r_[at[0], at[breaks + 1]], np.r_[at[breaks], at[-1]], strict=True):
+            push = sign * (u[first : last + 1] - u[first])
+            worth = float(push.max()) * slope / step
+            if worth > CLIPPED_RISE_LEVELS:
+                raise IdentificationError(
+                    f"record {p}: z_m stays at {end:.4g} m while u_v goes on {way} by {push.max():.3g} V "
+                    f"({worth:.1f} levels' worth): the sensor or the stage at a limit; a saturated record cannot be "
+                    "fitted; measure again inside the range"
+                )
 
 
 def read_records(paths: list[str | Path]) -> list[Record]:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import time
 
 import httpx
@@ -79,6 +80,59 @@ def test_a_loop_process_that_dies_is_started_again_and_the_instrument_comes_back
         wait_loop(op, lambda s: s["mode"] == "in_contact_region", 90)
         op.post("/api/loop/retract", json={"reason": "test: end"}).raise_for_status()
         wait_loop(op, lambda s: s["mode"] == "retracted", 30)
+
+
+def test_a_loop_process_whose_port_was_taken_meanwhile_comes_back_on_another(tmp_path):
+    with serve_cli(tmp_path, "--loop-process") as svc:
+        op = svc.client()
+        wait_loop(op, lambda s: s.get("target_online") and s["mode"] == "retracted", 60)
+        old = httpx.get(f"{svc.url}/api/health").json()["target_address"]
+        host, port = old.rsplit(":", 1)
+        squatter = _take_the_port_of_a_killed_loop_process(svc, (host, int(port)))
+        with squatter:
+            deadline = time.monotonic() + 120
+            while not (
+                (h := httpx.get(f"{svc.url}/api/health").json())["target_online"] and h["target_address"] != old
+            ):
+                assert time.monotonic() < deadline, (h, op.get("/api/events", params={"limit": 50}).json())
+                time.sleep(0.2)
+            assert h["target_address"].startswith(f"{host}:"), h
+            events = op.get("/api/events", params={"limit": 50}).json()["events"]
+            assert any(e["kind"] == "target_online" and h["target_address"] in e["message"] for e in events), events
+            assert op.get("/api/loop").json()["mode"] == "retracted"  # started over
+            op.post("/api/loop/land", json={}).raise_for_status()  # the design was installed on the new one
+            wait_loop(op, lambda s: s["mode"] == "in_contact_region", 90)
+            op.post("/api/loop/retract", json={"reason": "test: end"}).raise_for_status()
+            wait_loop(op, lambda s: s["mode"] == "retracted", 30)
+
+
+def _take_the_port_of_a_killed_loop_process(svc, address: tuple[str, int]) -> socket.socket:
+    """Kill the loop's process and listen on its port before the service starts it again there.
+
+    The port is free once the service has closed its side of the link (until then the dead process's side holds
+    it) and the service waits a second before a restart, and the new process takes a second or more to start: a
+    race this process wins in practice. When the new process takes the port first, it is killed again: each quick
+    end makes the service wait longer before the next start (1 s, 5 s, 30 s).
+    """
+    for _ in range(3):
+        (pid,) = [p for p, cmd in children(svc.process.pid) if "target-emulator" in cmd]
+        os.kill(pid, signal.SIGKILL)
+        deadline = time.monotonic() + 60
+        while True:
+            squatter = socket.socket()
+            squatter.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # past the dead link's TIME_WAIT
+            try:
+                squatter.bind(address)
+                squatter.listen()  # accepts nothing: the link's attempts there time out in their handshake
+                return squatter
+            except OSError:
+                squatter.close()
+            if [p for p, cmd in children(svc.process.pid) if "target-emulator" in cmd and p != pid]:
+                break  # a new process started: on this port if it is online there
+            assert time.monotonic() < deadline, "the port of the killed loop process was never free"
+            time.sleep(0.01)
+        wait_loop(svc.client(), lambda s: s.get("target_online") and s["mode"] == "retracted", 120)
+    raise AssertionError("the service started the loop's process again on its port before the test could take it")
 
 
 def ended_events(op: httpx.Client, events: list[dict] | None = None) -> list[int]:

@@ -16,6 +16,8 @@ same retract, watchdog, upload and telemetry paths as a real-time board.
 A child that ends by itself (a crash, a kill) is started again on its port,
 where the link reconnects and installs the design: the simulated instrument
 starts over, its tip retracted, and the event log says why it went offline.
+If another process took that port meanwhile, the child starts on a free one
+and the link follows it there (the online event gives the new address).
 """
 
 from __future__ import annotations
@@ -133,7 +135,11 @@ class LoopProcessTarget(RemoteTarget):
         return {**super().health(), "sim_speed": self._speed}
 
     def _keep_child(self) -> None:
-        """Start the child again, on its port, whenever it ends without :meth:`stop` (the link then reconnects)."""
+        """Start the child again, on its port, whenever it ends without :meth:`stop` (the link then reconnects).
+
+        When it cannot start there (another process has taken the port), the next try is on a free port, and the
+        link is pointed at it.
+        """
         quick = 0  # ends in a row, each soon after its start: the next start waits longer
         while not self._stop.is_set():
             born = time.monotonic()
@@ -152,15 +158,19 @@ class LoopProcessTarget(RemoteTarget):
                 {"exit_status": code},
             )
             child = None
+            port = self._port  # where the link is reconnecting
             while child is None:
                 if self._stop.wait(RESTART_BACKOFF_S[min(quick, len(RESTART_BACKOFF_S) - 1)]):
                     return
                 try:
-                    child = start_emulator_child(self._sim_file, self._speed, self._port)[0]
+                    child, host, port = start_emulator_child(self._sim_file, self._speed, port)
                 except AFMError as exc:
                     quick += 1
-                    self.last_error = f"the simulated loop's process did not start again: {exc}"
+                    self.last_error = f"the simulated loop's process did not start again on port {port}: {exc}"
                     log.warning("%s", self.last_error)
+                    port = 0  # its port may have been taken meanwhile (it is not reserved): a free one next
+            if port != self._port:
+                self._set_address(host, port)  # the link's next attempt goes there
             self.child = child
             if self._stop.is_set():  # stopped while it started: stop() may have ended the previous one only
                 child.terminate()

@@ -276,10 +276,9 @@ class RemoteTarget(EventSource):
         probe: ProbeParams | None = None,
         fallback: Callable[[], tuple[DesignDocument, str]] | None = None,
     ):
-        self._host, self._port = host, port
+        self._set_address(host, port)
         self._fallback = fallback
         self._runs_at: set[tuple[str, float]] = set()  # (design id, rate) pairs check_runs_at passed
-        self.address = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
         self.design, self.design_id = design, design_id
         self.heartbeat_s, self.link_timeout_s = heartbeat_s, link_timeout_s
         self.telemetry = TelemetryRing(ring_capacity)
@@ -488,6 +487,11 @@ class RemoteTarget(EventSource):
             else:
                 self._stop.wait(delay)
                 delay = min(2 * delay, BACKOFF_S[1])
+
+    def _set_address(self, host: str, port: int) -> None:
+        """Where the link connects from its next attempt on (a target that moved; the first one at construction)."""
+        self._host, self._port = host, port
+        self.address = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
 
     def _open(self) -> _Link:
         """Connect and handshake.

@@ -54,10 +54,13 @@ def _serve(data: Path, max_telemetry_clients: int, loop_process: bool = False) -
 
 
 class Backend:
-    def __init__(self, data: Path, max_telemetry_clients: int | None = None, loop_process: bool = False):
+    def __init__(
+        self, data: Path, max_telemetry_clients: int | None = None, loop_process: bool = False, sim_speed: float = 1.0
+    ):
         env = {k: v for k, v in os.environ.items() if not k.startswith("AFM_")}
         args = [sys.executable, "-m", "afm.cli", "serve", "--port", "0", "--data", str(data)]
         args += ["--loop-process"] if loop_process else []
+        args += ["--sim-speed", f"{sim_speed:g}"] if sim_speed != 1.0 else []
         if max_telemetry_clients is not None:
             args = [sys.executable, __file__, "--serve", str(data), str(max_telemetry_clients), str(int(loop_process))]
         self.proc = subprocess.Popen(
@@ -89,13 +92,16 @@ class Backend:
         self.proc.wait(20)
 
 
-async def _connect(url: str, rate_hz: float, encoding: str = "json"):
-    """A telemetry connection; while the previous run's clients are still counted (the cap: 503), try again."""
+async def _connect(url: str, rate_hz: float, encoding: str = "json", max_queue: int = 16):
+    """A telemetry connection; while the previous run's clients are still counted (the cap: 503), try again.
+
+    ``max_queue``: messages the client library takes off the socket before its reader asks (then TCP pushes back).
+    """
     deadline = time.monotonic() + 30
     stream = url.replace("http", "ws") + f"/ws/telemetry?rate_hz={rate_hz}&encoding={encoding}"
     while True:
         try:
-            return await websockets.connect(stream, compression=None, max_size=2**24)
+            return await websockets.connect(stream, compression=None, max_size=2**24, max_queue=max_queue)
         except websockets.InvalidStatus as exc:
             if exc.response.status_code != 503 or time.monotonic() > deadline:
                 raise
@@ -230,6 +236,43 @@ def misses_and_steal(seconds: float, clients: int = 1, window_s: float = 0.15) -
             "misses_near_steal": near, "chance": chance}  # fmt: skip
 
 
+async def _slow_client(url: str, stop: asyncio.Event) -> None:
+    async with await _connect(url, 50_000.0, max_queue=4) as ws:  # the loop's full rate; TCP pushes back soon
+        while not stop.is_set():
+            await ws.recv()
+            await asyncio.sleep(0.1)  # 10 messages a second, a quarter of the frames: always 80 waiting
+
+
+def slow_clients_rss(k: int, seconds: float, sim_speed: float = 4.0) -> dict:
+    """The backend's resident memory while ``k`` clients of the loop's full rate read a quarter of their frames.
+
+    At ``sim_speed`` 4 the simulated loop gives 200 kHz of samples, frames of 5000 samples (a board that fast
+    would): what a slow client keeps waiting is largest there.
+    """
+    with tempfile.TemporaryDirectory() as d:
+        b = Backend(Path(d), max_telemetry_clients=k + 8, sim_speed=sim_speed)
+        try:
+            time.sleep(2.0)
+            idle = _rss_mb(b.proc.pid)
+            samples: list[float] = []
+
+            async def run() -> None:
+                stop = asyncio.Event()
+                tasks = [asyncio.create_task(_slow_client(b.url, stop)) for _ in range(k)]
+                end = time.monotonic() + seconds
+                while time.monotonic() < end:
+                    await asyncio.sleep(1.0)
+                    samples.append(_rss_mb(b.proc.pid))
+                stop.set()
+                await asyncio.gather(*tasks, return_exceptions=True)
+
+            asyncio.run(run())
+        finally:
+            b.stop()
+    return {"clients": k, "seconds": seconds, "sim_speed": sim_speed, "idle_rss_mb": idle,
+            "peak_rss_mb": max(samples), "last_rss_mb": samples[-1]}  # fmt: skip
+
+
 def misses_during_synthesis(b: Backend, seconds: float) -> dict:
     before = b.health()["deadline_misses"]
     h = {"Authorization": f"Bearer {b.token}", "X-AFM-Client": "bench"}
@@ -267,7 +310,11 @@ def main(quick: bool = False) -> dict:
         for enc in ("json", "binary")
         for row in scaling(PROCESS_CLIENTS, 4.0 if quick else 60.0, enc, loop="process")
     ]
-    res = {"backend_idle_rss_mb": idle_rss, "telemetry": tele, "synthesis": synth, "telemetry_scaling": grow}
+    slow = [slow_clients_rss(k, 10.0 if quick else 30.0) for k in (16, 100)]
+    res = {
+        "backend_idle_rss_mb": idle_rss, "telemetry": tele, "synthesis": synth, "telemetry_scaling": grow,
+        "slow_clients_rss": slow,
+    }  # fmt: skip
     write("service", res)
     return res
 
@@ -287,6 +334,8 @@ if __name__ == "__main__":
         print(json.dumps([r for enc in ("json", "binary") for r in scaling(SCALING_CLIENTS, 8.0, enc)], indent=1))
     elif sys.argv[1:2] == ["--steal"]:  # the loop process's misses against the hypervisor's steal time, 90 s
         print(json.dumps(misses_and_steal(90.0, clients=int(sys.argv[2]) if len(sys.argv) > 2 else 1), indent=1))
+    elif sys.argv[1:2] == ["--slow-clients"]:  # the backend's memory with 16 and 100 slow full-rate clients, 30 s
+        print(json.dumps([slow_clients_rss(k, 30.0) for k in (16, 100)], indent=1))
     elif sys.argv[1:2] == ["--scaling-process"]:  # issue 14's table: the loop in its own process, 60 s a row
         rows = [r for enc in ("json", "binary") for r in scaling(PROCESS_CLIENTS, 60.0, enc, loop="process")]
         print(json.dumps(rows, indent=1))

@@ -95,6 +95,12 @@ def main() -> None:
     )
     v = bench_service.main(quick)
     say(f"- backend idle RSS {v['backend_idle_rss_mb']:.0f} MB")
+    for r in v["slow_clients_rss"]:
+        say(
+            f"- backend RSS with {r['clients']} slow clients of the loop's full rate (the simulated loop at "
+            f"{r['sim_speed']:g}x, each reading a quarter of its frames) for {r['seconds']:g} s: peak "
+            f"{r['peak_rss_mb']:.0f} MB, at the end {r['last_rss_mb']:.0f} MB (idle {r['idle_rss_mb']:.0f})"
+        )
     for t in v["telemetry"]:
 
         def spread(key: str, unit: str, t=t) -> str:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import tracemalloc
 
 import numpy as np
 import pytest
@@ -73,6 +74,37 @@ def test_a_client_that_falls_behind_loses_its_oldest_frames_and_is_told_how_many
     assert len(frames) == MAX_QUEUED_FRAMES
     assert frames[0]["first_sample"] == 300 and frames[0]["overflow"] and frames[0]["dropped"] == 300
     assert not frames[1]["overflow"] and frames[1]["dropped"] == 0
+
+
+def test_a_slow_client_holds_one_message_of_its_own_however_many_frames_wait_for_it():
+    # 80 frames of 1 MB wait for a slow client: the rate group's, shared. Its messages are its own copies (its header
+    # in front); made all at once they were 80 MB a client (16 slow clients took the service to 1.6 GB)
+    tail = json.dumps({"first_sample": 0, "t_s": [0.125] * 100_000})[1:]  # about 1 MB of JSON
+    late = _Frame(1, tail, None, None)
+
+    async def run():
+        sub = Subscription(1)
+        for _ in range(MAX_QUEUED_FRAMES):
+            sub.push(_Frame(100_000, tail, None, None))
+        tracemalloc.start()
+        messages = await sub.take(0.0)
+        waiting, sizes = [], []
+        for k, message in enumerate(messages):  # what the stream does: send it, then the next
+            waiting.append(len(sub.frames))
+            sizes.append(len(message))
+            if k == 0:
+                sub.push(late)  # a frame that comes meanwhile waits for the next take
+            del message
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        return peak, waiting, sizes, list(sub.frames)
+
+    peak, waiting, sizes, left = run_in_own_loop(run())
+    # each frame leaves the queue as its message is made (the late one took the place of the first)
+    assert waiting == [MAX_QUEUED_FRAMES - 1, *range(MAX_QUEUED_FRAMES - 1, 0, -1)]
+    assert len(sizes) == MAX_QUEUED_FRAMES and min(sizes) > len(tail)
+    assert peak < 3 * len(tail), f"{peak / 1e6:.1f} MB held at once for one client"
+    assert left == [late]
 
 
 def test_json_and_binary_clients_of_one_rate_get_the_same_samples():

@@ -26,6 +26,7 @@ import contextlib
 import json
 import time
 from collections import deque
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -75,14 +76,25 @@ class Subscription:
         self.frames.append(frame)
         self.ready.set()
 
-    async def take(self, timeout_s: float) -> list[str | bytes]:
-        """The frames waiting (at most ``timeout_s`` for one), each as this client is sent it (text or bytes)."""
+    async def take(self, timeout_s: float) -> Iterator[str | bytes]:
+        """The frames waiting (at most ``timeout_s`` for one), each as this client is sent it (text or bytes).
+
+        Each frame is made for this client when the iterator reaches it, and leaves the queue only then: a client
+        holds one message of its own at a time however many frames wait for it (those are its rate's, shared).
+        Made all at once, a slow client's 80 waiting frames were 80 copies of its own: 16 slow clients of 200 kHz
+        telemetry (the simulated loop at 4x its pace) took the service from 0.3 to 1.6 GB in 30 s, still growing.
+        """
         if not self.frames:
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self.ready.wait(), timeout_s)
         self.ready.clear()
-        out = []
-        while self.frames:
+        return self._messages(len(self.frames))
+
+    def _messages(self, n: int) -> Iterator[str | bytes]:
+        """The next ``n`` frames at most (those waiting at the take: frames arriving meanwhile wait for the next)."""
+        for _ in range(n):
+            if not self.frames:
+                return
             f = self.frames.popleft()
             self.seq += 1
             head = (
@@ -90,8 +102,7 @@ class Subscription:
                 f'"dropped":{self.dropped},"send_time":{time.time()!r},'
             )
             self.dropped = 0
-            out.append(f.for_client(head, self.encoding))
-        return out
+            yield f.for_client(head, self.encoding)
 
 
 class TelemetryFanout:

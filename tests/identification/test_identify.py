@@ -185,6 +185,20 @@ def test_a_hysteresis_record_that_dwells_where_its_ramps_turn_is_not_taken_for_a
         read_record(clipped)
 
 
+@pytest.mark.parametrize("u_noise_v", [0.0, 0.2, 0.5])
+def test_a_lab_hysteresis_record_with_a_noisy_voltage_passes_and_is_refused_once_clipped(tmp_path, u_noise_v):
+    # the voltage as a lab measures it (its monitor output, noisy): the highest reading of a dwell is noise above
+    # its first one (at 0.2 V rms, 2.3-2.9 levels' worth in three of five records: refused before the allowance)
+    for seed in range(5):
+        r = read_record(hysteresis_record(tmp_path / "h.csv", HIDDEN_ONE, 0, seed=seed, u_noise_v=u_noise_v))
+        lo, hi = r.z_m.min(), r.z_m.max()
+        clipped = write_record(
+            tmp_path / "c.csv", "hysteresis", r.stage, r.time_s, r.u_v, np.minimum(r.z_m, lo + 0.9 * (hi - lo))
+        )
+        with pytest.raises(IdentificationError, match=r"while u_v goes on rising by .* saturated record"):
+            read_record(clipped)
+
+
 def test_the_simulated_instruments_hysteresis_record_passes_and_refused_once_clipped_at_either_end(tmp_path):
     records, _ = run_on_simulator(load_sim_config(), load_design(), tmp_path)
     (h,) = [r for r in records if r.experiment == "hysteresis"]  # read back and checked: it passed

@@ -24,6 +24,7 @@ wrong (a record that cannot carry a model is refused, never fitted).
 from __future__ import annotations
 
 import csv
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -48,6 +49,9 @@ CLIPPED_PILE_UP = 1.5
 #: 0.21 of a level there (the quantised position reaches its last level just before the ramp turns; nine records:
 #: the default stage and two others, three seeds each); the same records clipped at 90 % of their span, 10.7-26.5
 CLIPPED_RISE_LEVELS = 2.0
+#: the noise of a measured voltage is allowed for that many sigmas (from its sample-to-sample steps): the largest of
+#: a dwell's readings less its first one. With 0.2 V rms on 60 V ramps, three records of five were refused without it
+CLIPPED_NOISE_SIGMAS = 6.0
 
 
 class IdentificationError(AFMError):
@@ -192,8 +196,8 @@ def _check_follows_the_drive(p: Path, u: np.ndarray, z: np.ndarray) -> None:
     Where a hysteresis record's ramps turn, the position holds its last level while the voltage goes *back* (the
     play of the hysteresis), as often as the ramps turn; at a clip (the sensor or the stage at a limit) it holds
     while the voltage goes on *towards* the extreme. So each stretch of consecutive samples on the highest level
-    (the lowest) is measured by how far the voltage rose (fell) during it, in levels' worth at the record's mean
-    slope, span of the position over span of the voltage.
+    (the lowest) is measured by how far the voltage rose (fell) during it, less what its noise explains, in levels'
+    worth at the record's mean slope, span of the position over span of the voltage.
 
     Examples
     --------
@@ -212,6 +216,10 @@ def _check_follows_the_drive(p: Path, u: np.ndarray, z: np.ndarray) -> None:
         which = "z_m" if levels.size < 2 else "u_v"
         raise IdentificationError(f"record {p}: {which} never changes: nothing was excited or measured")
     slope = (levels[-1] - levels[0]) / span_u
+    # the noise from the second differences: a ramp's cancel, up or down, and the noise of three readings remains
+    # (variance 6 sigma^2); their median absolute deviation is blind to the few at the turns
+    bends = np.diff(u, 2)
+    noise_v = 1.4826 * float(np.median(np.abs(bends - np.median(bends)))) / math.sqrt(6.0)
     top = (levels[-1], levels[-1] - levels[-2], 1.0, "rising")
     bottom = (levels[0], levels[1] - levels[0], -1.0, "falling")
     for end, step, sign, way in (top, bottom):
@@ -219,7 +227,7 @@ def _check_follows_the_drive(p: Path, u: np.ndarray, z: np.ndarray) -> None:
         breaks = np.flatnonzero(np.diff(at) > 1)
         for first, last in zip(np.r_[at[0], at[breaks + 1]], np.r_[at[breaks], at[-1]], strict=True):
             push = sign * (u[first : last + 1] - u[first])
-            worth = float(push.max()) * slope / step
+            worth = (float(push.max()) - CLIPPED_NOISE_SIGMAS * noise_v) * slope / step
             if worth > CLIPPED_RISE_LEVELS:
                 raise IdentificationError(
                     f"record {p}: z_m stays at {end:.4g} m while u_v goes on {way} by {push.max():.3g} V "

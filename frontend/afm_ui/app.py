@@ -307,7 +307,10 @@ class OperatorUI:
         self._lease_renewal_s = max(1.0, info.duration_s / 3)  # a third of the lease the backend granted
 
     async def refresh_lists(self) -> None:
-        """Recorded sweeps and stored designs: on demand (events, new tabs) and every few seconds."""
+        """Recorded sweeps, stored designs and what the loop runs on: on demand and every few seconds.
+
+        On demand: events that change the lists, a new tab, a reconnected telemetry stream.
+        """
         while True:
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._lists_due.wait(), self.config.lists_period_s)
@@ -315,10 +318,13 @@ class OperatorUI:
             if not self.tabs:
                 continue
             try:
-                sweeps, designs = await asyncio.gather(self.backend.sweeps(), self.backend.designs())
+                sweeps, designs, health = await asyncio.gather(
+                    self.backend.sweeps(), self.backend.designs(), self.backend.health()
+                )
             except BackendError as exc:
                 log.info("lists not refreshed: %s", exc)
                 continue
+            self.model.health = health  # a loop process started again may have moved to another port
             for panels in list(self.tabs.values()):
                 panels.sweeps.set_sweeps(sweeps)
                 panels.designs.set_designs(designs)

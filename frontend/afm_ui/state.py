@@ -22,6 +22,7 @@ import numpy as np
 
 from afm_shared.schemas import (
     EventMsg,
+    HealthResponse,
     LoopState,
     SafetyLimits,
     StateMsg,
@@ -413,6 +414,8 @@ class LoopModel:
         self.frames = 0
         self.dropped = 0
         self.last_frame_at: float | None = None  # monotonic time of the last frame
+        #: what the loop runs on, as the backend's health says (the simulator and its pace, or a target's address)
+        self.health: HealthResponse | None = None
 
     def _capacity(self, rate_hz: float) -> int:
         return max(2, round(self.window_s * rate_hz))

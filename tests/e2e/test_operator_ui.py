@@ -17,6 +17,8 @@ import httpx
 import pytest
 from playwright.sync_api import expect
 
+from tests.service.conftest import SIM_SPEED
+
 from .conftest import ARTIFACTS, Stack
 from .operator_page import OperatorPage, wait_until
 
@@ -33,6 +35,9 @@ def test_the_page_shows_the_operator_controls(safe_stack: Stack, browser):
     expect(ui.field("Selector")).to_have_value("Controller 2")
     expect(ui.field("Setpoint (Hz)")).to_be_visible()
     ui.expect_mode("retracted")
+    # what the loop runs on: never to be guessed (here the suite's simulated AFM, at its pace)
+    expect(ui.hook("instrument")).to_have_attribute("data-kind", "sim")
+    expect(ui.hook("instrument")).to_contain_text(f"Simulated AFM (in the service's process), {SIM_SPEED:g}x real time")
     expect(ui.hook("controller")).to_have_attribute("data-controller", "c1")
     expect(ui.hook("readout-z")).to_have_text("0.0 nm")
     expect(ui.hook("readout-df")).to_contain_text("Hz")

@@ -6,12 +6,12 @@ import html
 
 import pytest
 
-from afm_shared.schemas import SwitchInfo
+from afm_shared.schemas import HealthResponse, SwitchInfo
 from afm_ui import display as d
 from afm_ui.display import length, region_label
 from afm_ui.panels.controls import landing_step, switch_html
 from afm_ui.panels.probe_scene import probe_label, sample_text, tip_height
-from afm_ui.panels.status import lease_html, link_html, loop_html, tip_html
+from afm_ui.panels.status import instrument_html, lease_html, link_html, loop_html, tip_html
 from afm_ui.state import Connection, tip_view
 from afm_ui.tab import tab_name
 
@@ -85,6 +85,25 @@ def test_tab_names_are_valid_client_names_and_unique_per_ui():
     assert name == "ui-lab-pc-3:8080-tab-12"
     assert len(tab_name("h" * 200, 8080, 1)) <= 64
     assert tab_name("h", 8080, 1) != tab_name("h", 8081, 1)
+
+
+def _health(**kw) -> HealthResponse:
+    base = dict(status="ok", version="0", target_kind="sim", target_online=True, loop_mode="retracted",
+                loop_rate_hz=50_000.0, deadline_misses=0, worst_lateness_s=0.0, uptime_s=1.0)  # fmt: skip
+    return HealthResponse(**{**base, **kw})
+
+
+def test_the_status_says_whether_the_loop_runs_on_the_simulator_and_at_what_pace_or_on_a_target():
+    assert instrument_html(None) == ""  # until the backend said
+    own = instrument_html(_health())
+    assert 'data-kind="sim"' in own and "Simulated AFM (in the service&#x27;s process), real time" in own
+    assert d.ORANGE not in own
+    fast = instrument_html(_health(loop_process=True, target_address="127.0.0.1:40001", sim_speed=4.0))
+    assert "Simulated AFM (in a process of its own), 4x real time &middot; 50 kHz loop" in fast
+    assert d.ORANGE in fast  # its seconds are not the wall clock's
+    board = instrument_html(_health(target_kind="tcp", target_address="[fd00::5]:5020", loop_rate_hz=20_000.0))
+    assert 'data-kind="tcp"' in board and "Instrument at [fd00::5]:5020 &middot; 20 kHz loop" in board
+    assert "Simulated" not in board
 
 
 def test_status_lines_say_who_holds_control_and_whether_the_backend_is_there():

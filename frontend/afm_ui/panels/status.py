@@ -1,4 +1,4 @@
-"""Status at the top of every tab: backend link, loop mode, online controller, phase, who holds control.
+"""Status at the top of every tab: backend link, instrument, loop mode, online controller, phase, who holds control.
 
 The link line turns red the moment the telemetry stream is lost, and
 says that the UI is reconnecting by itself. The lease line says whether
@@ -20,6 +20,7 @@ class StatusPanel:
         self._tab = tab
         gui = tab.gui
         self._link = gui.add_html("")
+        self._instrument = gui.add_html("")  # the simulator or a real target: an operator must never have to guess
         self._loop = gui.add_html("")
         self._tip = gui.add_html("")  # its own element: the mode line above stays put while the tip moves
         self._lease = gui.add_html("")
@@ -41,6 +42,7 @@ class StatusPanel:
     def refresh(self) -> None:
         model, tab = self._tab.model, self._tab
         self._link.content = link_html(model.connection.connected, model.connection, tab.backend.base_url)
+        self._instrument.content = instrument_html(model.health)
         self._loop.content = loop_html(model.state)
         tip = model.tip()
         self._tip.content = tip_html(tip) if tip is not None else ""
@@ -62,6 +64,40 @@ def link_html(connected: bool, conn, url: str) -> str:
         f'<div data-testid="link" data-up="0" style="color:white;background:{d.RED};padding:4px 6px;'
         f'border-radius:4px;font-weight:600">&#9888; Backend lost ({since:.0f} s): {html.escape(conn.message)}. '
         f"Reconnecting by itself (attempt {conn.attempts}{retry}). The instrument's own safety rules keep running."
+        "</div>"
+    )
+
+
+def instrument_html(health) -> str:
+    """What the loop runs on (``GET /api/health``): the simulated AFM, where and how fast, or a target's address.
+
+    Empty until the backend said. A simulator paced faster than real time is shown in orange: its seconds are
+    not the wall clock's.
+
+    Examples
+    --------
+    >>> from afm_shared.schemas import HealthResponse
+    >>> h = HealthResponse(status="ok", version="0", target_kind="tcp", target_address="10.0.0.5:5020",
+    ...                    target_online=True, loop_mode="retracted", loop_rate_hz=50_000.0, deadline_misses=0,
+    ...                    worst_lateness_s=0.0, uptime_s=1.0)
+    >>> "Instrument at 10.0.0.5:5020 &middot; 50 kHz loop" in instrument_html(h)
+    True
+    """
+    if health is None:
+        return ""
+    colour = d.GREY
+    if health.target_kind == "sim":
+        where = "in a process of its own" if health.loop_process else "in the service's process"
+        speed = health.sim_speed or 1.0
+        pace = "real time"
+        if speed != 1.0:
+            pace, colour = f"{speed:g}x real time", d.ORANGE
+        text = f"Simulated AFM ({where}), {pace}"
+    else:
+        text = f"Instrument at {health.target_address}"
+    return (
+        f'<div data-testid="instrument" data-kind="{html.escape(health.target_kind)}" '
+        f'style="font-size:0.85em;color:{colour}">{html.escape(text)} &middot; {health.loop_rate_hz / 1e3:g} kHz loop'
         "</div>"
     )
 

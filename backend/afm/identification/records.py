@@ -49,7 +49,7 @@ CLIPPED_PILE_UP = 1.5
 #: 0.21 of a level there (the quantised position reaches its last level just before the ramp turns; nine records:
 #: the default stage and two others, three seeds each); the same records clipped at 90 % of their span, 10.7-26.5
 CLIPPED_RISE_LEVELS = 2.0
-#: the noise of a measured voltage is allowed for that many sigmas (from its sample-to-sample steps): the largest of
+#: the noise of a measured voltage is allowed for that many sigmas (from its second differences): the largest of
 #: a dwell's readings less its first one. With 0.2 V rms on 60 V ramps, three records of five were refused without it
 CLIPPED_NOISE_SIGMAS = 6.0
 

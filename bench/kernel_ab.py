@@ -10,7 +10,7 @@ the first quartile.
 
 Why one process, interleaved: this VM's speed changes by up to 2x within minutes (a copy of the loop measured
 against itself in separate processes, in turn: 5-10 % apart either way), which hides the few per cent a change
-of the loop makes; within one process, round after round, a copy measures 1.008-1.015 against itself.
+of the loop makes; within one process, round after round, a copy measured 1.002 / 1.007 against itself.
 """
 
 from __future__ import annotations

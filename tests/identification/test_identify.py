@@ -185,6 +185,25 @@ def test_a_hysteresis_record_that_dwells_where_its_ramps_turn_is_not_taken_for_a
         read_record(clipped)
 
 
+@pytest.mark.parametrize(
+    ("experiment", "constant", "message"),
+    [
+        ("dynamics", "z", "z_m never changes"),
+        ("hysteresis", "z", "z_m never changes"),
+        ("hysteresis", "u", "u_v never changes"),
+    ],
+)
+def test_a_record_that_excited_or_measured_nothing_is_refused_naming_the_column(
+    tmp_path, experiment, constant, message
+):
+    t = np.arange(300) * 1e-3
+    ramp = np.linspace(0.0, 1.0, t.size)
+    u, z = (ramp, np.full(t.size, 5e-9)) if constant == "z" else (np.full(t.size, 2.0), ramp * 1e-7)
+    p = write_record(tmp_path / "flat.csv", experiment, "stage 1", t, u, z)
+    with pytest.raises(IdentificationError, match=f"{message}: nothing was excited or measured"):
+        read_record(p)
+
+
 @pytest.mark.parametrize("u_noise_v", [0.0, 0.2, 0.5])
 def test_a_lab_hysteresis_record_with_a_noisy_voltage_passes_and_is_refused_once_clipped(tmp_path, u_noise_v):
     # the voltage as a lab measures it (its monitor output, noisy): the highest reading of a dwell is noise above

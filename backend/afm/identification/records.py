@@ -156,10 +156,12 @@ def read_record(path: str | Path) -> Record:
             f"record {p}: time_s must increase by one sampling period (jitter at most {MAX_JITTER:.0%}); "
             f"steps range {dt.min():.3g} .. {dt.max():.3g} s"
         )
+    if np.all(z == z[0]):
+        raise IdentificationError(f"record {p}: z_m never changes: nothing was excited or measured")
+    # a clip, told apart by what each record's drive does: the multisine's levels thin out towards the extremes
+    # (a clip piles up on the last); a hysteresis record's ramps dwell where they turn by design (seen: 1.9 times
+    # the next level's count over TCP), and its voltage then goes back, where at a clip it goes on
     if experiment == "dynamics":
-        # a hysteresis record's ramps turn at the same extremes again and again, where the play of the hysteresis
-        # holds the position a while after the voltage turned: a pile-up on its last levels by design (seen: 1.9
-        # times the next level's count over TCP), not a clip. The trend this check needs holds for the multisine.
         _check_not_clipped(p, z)
     else:
         _check_follows_the_drive(p, u, z)
@@ -177,8 +179,6 @@ def _check_not_clipped(p: Path, z: np.ndarray) -> None:
     at its crests by nature; it is not refused, nor checked, by this rule.)
     """
     levels, counts = np.unique(z, return_counts=True)
-    if levels.size < 2:
-        raise IdentificationError(f"record {p}: z_m never changes: nothing was excited or measured")
     if levels.size < 4:
         return  # too few levels to see a trend
     for end, (n_end, n_next, n_before) in ((levels[-1], counts[:-4:-1]), (levels[0], counts[:3])):
@@ -210,11 +210,10 @@ def _check_follows_the_drive(p: Path, u: np.ndarray, z: np.ndarray) -> None:
     ...     print(str(e).split(": ")[1])
     z_m stays at 1.5e-07 m while u_v goes on rising by 2.51 V (37.6 levels' worth)
     """
-    levels = np.unique(z)
+    levels = np.unique(z)  # at least two (read_record)
     span_u = float(u.max() - u.min())
-    if levels.size < 2 or span_u <= 0.0:
-        which = "z_m" if levels.size < 2 else "u_v"
-        raise IdentificationError(f"record {p}: {which} never changes: nothing was excited or measured")
+    if span_u <= 0.0:
+        raise IdentificationError(f"record {p}: u_v never changes: nothing was excited or measured")
     slope = (levels[-1] - levels[0]) / span_u
     # the noise from the second differences: a ramp's cancel, up or down, and the noise of three readings remains
     # (variance 6 sigma^2); their median absolute deviation is blind to the few at the turns

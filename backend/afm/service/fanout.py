@@ -81,8 +81,9 @@ class Subscription:
 
         Each frame is made for this client when the iterator reaches it, and leaves the queue only then: a client
         holds one message of its own at a time however many frames wait for it (those are its rate's, shared).
-        Made all at once, a slow client's 80 waiting frames were 80 copies of its own: 16 slow clients of 200 kHz
-        telemetry (the simulated loop at 4x its pace) took the service from 0.3 to 1.6 GB in 30 s, still growing.
+        Made all at once, a slow client's 80 waiting frames were 80 copies of its own: 100 slow clients of 200 kHz
+        telemetry (the simulated loop at 4x its pace) took the service to 906 MB, 334 MB since
+        (``python bench/bench_service.py --slow-clients``).
         """
         if not self.frames:
             with contextlib.suppress(TimeoutError):

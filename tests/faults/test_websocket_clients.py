@@ -12,9 +12,10 @@ What ``afm.service.routers.telemetry`` promises, checked from the outside:
   ``CLIENT_SEND_TIMEOUT_S`` for its socket: it gets nothing newer, and meanwhile
   the loop, the service's memory and another client's stream go on as before.
 
-Throughout, a second client (:class:`Watcher`) keeps receiving frames and
-the loop's time keeps advancing. The rates asserted are loose (half the
-rate asked for): the point is "keeps serving", not speed.
+Throughout, a second client (:class:`Watcher`) keeps receiving frames: it
+gets every sample the loop produced, and after each misbehaviour catches up
+with the loop. Measured in the loop's own time, waited for, not timed: on a
+loaded machine the loop and the clients slow down together.
 """
 
 from __future__ import annotations
@@ -22,8 +23,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import inspect
-import itertools
 import json
+import math
 import socket
 import time
 from dataclasses import dataclass, field
@@ -45,7 +46,9 @@ pytestmark = [pytest.mark.xdist_group("ws-faults"), pytest.mark.slow]
 
 #: what the healthy clients ask for (samples per second)
 RATE_HZ = 1000.0
-WATCH_MIN_S = 1.0
+#: how long the healthy client may take to catch up with the loop after a misbehaviour (s): a bound for a stuck
+#: stream, not a speed (it catches up within a frame's age, some 30 ms, on a quiet machine)
+CATCH_UP_S = 60.0
 
 
 @pytest.fixture(scope="module")
@@ -78,7 +81,8 @@ class Watcher:
     """A well-behaved client reading every message; counts the samples it gets and when."""
 
     url: str
-    samples: list[tuple[float, int]] = field(default_factory=list)  # (receive time, samples in the frame)
+    # (receive time (monotonic), loop time of the frame's first sample, of its last)
+    frames: list[tuple[float, float, float]] = field(default_factory=list)
     seqs: list[int] = field(default_factory=list)
     overflow: bool = False
     closed: str | None = None
@@ -91,41 +95,40 @@ class Watcher:
                 async for raw in ws:
                     msg = json.loads(raw)
                     if msg["type"] == "samples":
-                        self.samples.append((time.monotonic(), len(msg["t_s"])))
+                        if msg["t_s"]:
+                            self.frames.append((time.monotonic(), msg["t_s"][0], msg["t_s"][-1]))
                         self.seqs.append(msg["seq"])
                         self.overflow |= msg["overflow"]
         except websockets.ConnectionClosed as exc:
             self.closed = repr(exc)
 
-    def rate(self, t0: float, t1: float) -> float:
-        """Samples per second received between ``t0`` and ``t1`` (monotonic)."""
-        return sum(n for t, n in self.samples if t0 <= t < t1) / (t1 - t0)
+    def served_s(self, t0: float, t1: float) -> float:
+        """Loop time (s) of the samples received between ``t0`` and ``t1`` (monotonic)."""
+        got = [(first, last) for t, first, last in self.frames if t0 <= t < t1]
+        return max(last for _, last in got) - min(first for first, _ in got) if got else 0.0
 
-    def longest_gap(self, t0: float, t1: float) -> float:
-        times = [t0] + [t for t, _ in self.samples if t0 <= t < t1] + [t1]
-        return max(b - a for a, b in itertools.pairwise(times))
+    def newest_s(self) -> float:
+        return self.frames[-1][2] if self.frames else -math.inf
 
 
 @contextlib.asynccontextmanager
 async def watching(service):
-    """A :class:`Watcher` running while the block runs; after it: it received all along, in order."""
+    """A :class:`Watcher` running while the block runs; after it: it got every sample up to the loop's time then."""
     w = Watcher(ws_url(service))
     task = asyncio.create_task(w.run())
-    while not w.samples:  # streaming before the misbehaviour starts
+    while not w.frames:  # streaming before the misbehaviour starts
         assert not task.done(), w.closed
         await asyncio.sleep(0.05)
-    t0 = time.monotonic()
     yield w
-    # at least a second of watching, the time after the misbehaviour included: a rate over a few
-    # milliseconds (a misbehaviour refused at once) would count no frame at all
-    await asyncio.sleep(max(0.0, t0 + WATCH_MIN_S - time.monotonic()))
-    t1 = time.monotonic()
-    assert not task.done(), f"the healthy client was disconnected: {w.closed}"
+    t_end = await asyncio.to_thread(loop_time, service)
+    deadline = time.monotonic() + CATCH_UP_S
+    while w.newest_s() < t_end:  # the stream goes on past the misbehaviour
+        assert not task.done(), f"the healthy client was disconnected: {w.closed}"
+        assert time.monotonic() < deadline, f"the healthy client stuck at {w.newest_s():.3f} s, the loop at {t_end:.3f}"
+        await asyncio.sleep(0.05)
     task.cancel()
     with contextlib.suppress(asyncio.CancelledError):
         await task
-    assert w.rate(t0, t1) >= 0.5 * RATE_HZ, w.rate(t0, t1)
-    assert w.longest_gap(t0, t1) < 1.0, w.longest_gap(t0, t1)
     assert w.seqs == list(range(w.seqs[0], w.seqs[0] + len(w.seqs))) and not w.overflow  # nothing lost
 
 
@@ -358,14 +361,17 @@ def test_a_client_that_stops_reading_is_dropped_and_blocks_nobody(service):
             rss0 = rss_kib(pid)
             slow = await asyncio.to_thread(StalledClient, ws_url(service, 50000))
             t_stall = time.time()
-            m_stall = time.monotonic()
+            m_stall, loop_stall = time.monotonic(), await asyncio.to_thread(loop_time, service)
             await asyncio.sleep(stall_s)  # it reads nothing meanwhile
-            m_end = time.monotonic()
+            m_end, loop_end = time.monotonic(), await asyncio.to_thread(loop_time, service)
             grown_mib = (rss_kib(pid) - rss0) / 1024
             messages, ended = await asyncio.to_thread(slow.drain, 15.0)
             slow.close()
-        # the healthy client got its full stream during the stall (watching checks the whole block too)
-        assert w.rate(m_stall, m_end) >= 0.5 * RATE_HZ
+        # the healthy client was served during the stall, not only once the stalled one was dropped: most of the
+        # loop's time meanwhile (a fanout waiting for the stalled socket serves nobody while it waits; a frame's age
+        # on a quiet machine is some 30 ms of the 10 s); that nothing was lost, watching checks
+        served, advanced = w.served_s(m_stall, m_end), loop_end - loop_stall
+        assert served >= 0.5 * advanced, f"served {served:.2f} s of the loop's {advanced:.2f} s during the stall"
         # at 50 kHz the stalled client would have been sent ~3 MB/s; the service kept at most its socket buffers
         assert grown_mib < 12, f"the service grew by {grown_mib:.0f} MiB while a client did not read"
         # it was dropped: nothing newer than the send timeout after its buffers filled, then the reason

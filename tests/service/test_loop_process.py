@@ -34,7 +34,8 @@ def test_a_loop_process_lands_retracts_and_ends_with_the_service(tmp_path):
         op = svc.client()
         op.post("/api/loop/land", json={}).raise_for_status()
         st = wait_loop(op, lambda s: s["mode"] == "in_contact_region", 90)
-        assert st["target_kind"] == "tcp" and st["contact_detected"]  # the loop's own state, over the wire
+        # the loop's own state, over the wire, saying what it runs on as the health does
+        assert st["target_kind"] == "sim" and st["contact_detected"]
         op.post("/api/loop/retract", json={"reason": "test"}).raise_for_status()
         wait_loop(op, lambda s: s["mode"] == "retracted", 30)
         svc.process.kill()  # SIGKILL: the service cannot stop its child itself

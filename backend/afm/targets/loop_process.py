@@ -98,6 +98,10 @@ class LoopProcessTarget(RemoteTarget):
         The design to run instead of one the child's rate could not hold (:class:`RemoteTarget`).
     """
 
+    #: what the loop runs on, as ``GET /api/loop`` and ``GET /api/health`` say it: the simulated AFM, reached over
+    #: the target protocol (the operator is not at an instrument's controls)
+    kind = "sim"
+
     def __init__(
         self,
         design: DesignDocument,

@@ -630,7 +630,7 @@ class RemoteTarget(EventSource):
         self.telemetry.append(rows)
 
     def _on_state(self, link: _Link, msg: wire.State) -> None:
-        st = msg.state.model_copy(update={"target_kind": "tcp", "target_online": True})
+        st = msg.state.model_copy(update={"target_kind": self.kind, "target_online": True})
         s = msg.stats
         with self._lock:
             self._snapshot = st
@@ -750,8 +750,9 @@ class RemoteTarget(EventSource):
         p, lim, d = self._probe, self.design.actuator.limits, self.design
         lo, hi = p.setpoint_range_hz
         return LoopState(
-            target_kind="tcp", target_online=False, mode="offline", online_controller="none", selector="controller2",
-            design_id=self.design_id, design_name=d.name, time_s=0.0, z_m=0.0, z_ref_m=0.0, delta_f_hz=0.0, u_v=0.0,
+            target_kind=self.kind, target_online=False, mode="offline", online_controller="none",
+            selector="controller2", design_id=self.design_id, design_name=d.name,
+            time_s=0.0, z_m=0.0, z_ref_m=0.0, delta_f_hz=0.0, u_v=0.0,
             coarse_position_m=0.0, force_setpoint_hz=p.contact_threshold_hz, contact_detected=False,
             limits=SafetyLimits(crash_delta_f_hz=p.crash_limit_hz, abort_abs_delta_f_hz=p.abort_abs_hz,
                                 u_min_v=lim.u_min_v, u_max_v=lim.u_max_v, fine_travel_m=lim.fine_travel_m,

@@ -126,10 +126,17 @@ class SafetyLimits(_Msg):
     setpoint_max_hz: float
 
 
+#: ``target_kind`` of the loop's state and of the health: what the loop runs on
+TARGET_KIND = (
+    "what the loop runs on: 'sim' the simulated AFM (in the service's process, or in one of its own with "
+    "afm serve --loop-process), 'tcp' an instrument reached over the target protocol (docs/target-protocol.md)"
+)
+
+
 class LoopState(_Msg):
     """``GET /api/loop``: everything an operator needs to see at a glance."""
 
-    target_kind: Literal["sim", "tcp"]
+    target_kind: Literal["sim", "tcp"] = Field(description=TARGET_KIND)
     target_online: bool
     mode: LoopMode
     online_controller: ControllerName

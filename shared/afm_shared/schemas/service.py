@@ -9,6 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from .design_spec import DesignSpec
 from .inputs import InputModel
+from .loop import TARGET_KIND
 
 #: the bundled design presets (``afm/data/presets/<name>.json``; a test keeps the two lists equal)
 PresetName = Literal["paper"]
@@ -44,7 +45,7 @@ class _Msg(BaseModel):
 class HealthResponse(_Msg):
     status: Literal["ok", "degraded"]
     version: str
-    target_kind: Literal["sim", "tcp"]
+    target_kind: Literal["sim", "tcp"] = Field(description=TARGET_KIND)
     target_address: str | None = None
     loop_process: bool = Field(
         default=False,

@@ -9,7 +9,10 @@ import sys
 import numpy as np
 import pytest
 
-from afm.design import default_design_path, load_design
+from afm.design import default_design_path, load_design, load_preset
+from afm.design.spec import on_actuator_file
+from afm.model.actuator import default_actuator_path
+from afm_shared.schemas import DesignSpec
 
 REL = 1e-5
 _NUMBER = re.compile(r"[-+]?\d+(?:\.\d+)?(?:e[-+]?\d+)?")
@@ -144,6 +147,19 @@ def test_bad_command_lines_exit_2_with_a_message_and_no_traceback(tmp_path, args
     assert r.returncode == 2
     assert message in r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_a_spec_on_another_actuator_is_named_after_it(tmp_path):
+    # a design of the paper's spec on an identified stage is not the paper's design: its name says on what
+    model = json.loads(default_actuator_path().read_text())
+    model["name"] = "stage A,\n identified"  # one line in lists and CSV headers
+    (tmp_path / "identified.json").write_text(json.dumps(model))
+    spec = on_actuator_file(load_preset("paper"), tmp_path / "identified.json")
+    assert spec.name == "paper on stage A, identified" and spec.actuator_file.endswith("identified.json")
+    assert load_preset("paper").designing_on(actuator_model=model).name == "paper on stage A, identified"
+    model["name"] = "x" * 200  # the spec's name has at most 100 characters, as a spec file's
+    long = load_preset("paper").designing_on(actuator_model=model)
+    assert DesignSpec.model_validate(long.model_dump()).name == long.name and len(long.name) == 100
 
 
 def test_a_malformed_design_file_is_refused(tmp_path):

@@ -54,8 +54,8 @@ def on_actuator_file(spec: DesignSpec, path: str | Path) -> DesignSpec:
     """
     from afm.model.actuator import load_actuator
 
-    load_actuator(path)
-    return spec.designing_on(actuator_file=str(path))
+    model = load_actuator(path)
+    return spec.designing_on(actuator_file=str(path), model_name=model.name)
 
 
 def on_actuator_model(spec: DesignSpec, model: ActuatorFile) -> DesignSpec:

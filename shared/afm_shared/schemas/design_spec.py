@@ -19,6 +19,7 @@ assigned). A pole the tool must choose is a search slot::
 from __future__ import annotations
 
 import math
+from pathlib import PurePath
 from typing import Annotated, Literal
 
 from pydantic import ConfigDict, Discriminator, Field, Tag, field_validator, model_validator
@@ -407,18 +408,27 @@ class DesignSpec(_Strict):
             raise ValueError(f"give at most one of actuator_file, actuator_name and actuator_model, got {given}")
         return self
 
-    def designing_on(self, *, actuator_file: str | None = None, actuator_model: dict | None = None) -> DesignSpec:
+    def designing_on(
+        self, *, actuator_file: str | None = None, actuator_model: dict | None = None, model_name: str | None = None
+    ) -> DesignSpec:
         """This spec on another actuator model (a file, or inline), both controllers on that model's own nominal.
 
         The way from an identified stage to its controllers: the specifications,
         searches and compensators kept, the model replaced, no ``nominal`` (the
         model's own: the paper's choice of the stiffest stage, the softest gain,
-        the longest delay of its box).
+        the longest delay of its box). The spec is renamed ``<name> on <model>``
+        (``model_name``; by default the inline model's ``name``, or the file's
+        stem): a design of the paper's spec on another stage is not the paper's.
         """
         if (actuator_file is None) == (actuator_model is None):
             raise ValueError("give exactly one of actuator_file and actuator_model")
+        if model_name is None:
+            model_name = str(actuator_model.get("name", "")) if actuator_model is not None else ""
+            model_name = model_name or PurePath(actuator_file or "").stem or "another actuator"
+        name = f"{self.name} on {' '.join(model_name.split())}"
         return self.model_copy(
             update={
+                "name": name if len(name) <= 100 else name[:97] + "...",
                 "actuator_file": actuator_file,
                 "actuator_name": None,
                 "actuator_model": actuator_model,

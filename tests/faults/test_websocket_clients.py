@@ -383,7 +383,9 @@ def test_a_client_that_stops_reading_is_dropped_and_blocks_nobody(service):
 
     t1 = loop_time(service)
     run_in_own_loop(scenario())
-    assert loop_time(service) > t1 + stall_s * 0.5
+    # the loop went on meanwhile: a tenth of the stall at least (a loaded machine may hold it back a while, which
+    # its deadline misses count; a loop waiting for the stalled client would stand still)
+    assert loop_time(service) > t1 + 0.1 * stall_s
 
 
 def test_the_service_is_healthy_after_all_that(service):

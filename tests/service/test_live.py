@@ -20,6 +20,9 @@ import httpx
 import pytest
 import websockets
 
+from afm.plans.sweep import curve_figures
+from afm.simulation.config import load_sim_config
+from afm.simulation.probe import load_probe
 from afm_shared.schemas import SweepRequest
 from afm_shared.sweep_csv import read_sweep_csv
 from tests.aio import run_in_own_loop
@@ -315,9 +318,22 @@ def test_a_sweep_is_recorded_listed_and_downloaded_with_both_branches(service, o
     meta, cols = read_sweep_csv(csv.text)
     assert meta["design_id"] == "paper-default" and float(meta["omega_rad_s"]) == 5.0
     assert json.loads(meta["model"])["target"] == "simulator"  # JSON, not a Python repr
-    assert meta["center_m"] == "null"  # the request left it to the landing
+    # the centre the landing put it at (the request left it), as the API and the sweep_started event say
+    assert meta["center_from"] == "landing" and float(meta["center_m"]) == s["center_m"]
+    started = op.get("/api/events", params={"kind": "sweep_started", "limit": 200}).json()["events"]
+    # (the loop's event and the audit record of the request)
+    assert {e["detail"]["center_m"] for e in started if e["detail"]["sweep_id"] == sid} == {s["center_m"]}
+    ref = (cols["z_ref_m"].min() + cols["z_ref_m"].max()) / 2
+    assert ref == pytest.approx(s["center_m"], abs=1e-10)  # the reference's own middle
+    assert float(meta["range_m"]) == 2 * float(meta["amplitude_m"])
     assert set(cols["branch"]) == {0, 1} and set(cols["cycle"]) == {0, 1}
     assert len(cols["time_s"]) == s["n_samples"]
+    # the curve's figures of afm sweep's files, from the CSV's own columns and the simulated probe
+    figures = curve_figures(cols, load_probe(load_sim_config().probe.file)).header()
+    assert figures.keys() <= meta.keys()
+    for key, value in figures.items():  # the CSV's columns are rounded (the lag's speed from them: 6e-6 apart)
+        assert float(meta[key]) == pytest.approx(value, rel=1e-4, abs=1e-12), key
+    assert float(meta["separation_sigma"]) > 0 and s["max_slope_hz_per_m"] == float(meta["max_slope_hz_per_m"])
 
 
 def test_retract_needs_no_token_and_is_logged_with_its_origin(service, op):

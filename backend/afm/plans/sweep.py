@@ -42,6 +42,9 @@ from afm.plans.plan import ExitRule, Phase, Plan, PlanError, Reference
 from afm_shared.schemas import SweepRequest
 from afm_shared.sweep_csv import APPROACH, RETRACT, write_sweep_csv
 
+if typing.TYPE_CHECKING:
+    from afm.simulation.probe import ProbeParams
+
 #: the top of a default sweep is this far below the landing's contact-threshold reading: half the 5 nm encoder
 #: step of the shipped stage, since the reading is quantised and may be up to half a step past the true -0.4 Hz
 #: point, which is itself only 3 nm from touching (probe notes). Measured: the curve still reaches -0.42..-0.47 Hz
@@ -483,6 +486,61 @@ def hysteresis(
     )
 
 
+@dataclass(frozen=True)
+class CurveFigures:
+    """What a sweep's CSV header says of its curve, whoever recorded it (``afm sweep`` or the service).
+
+    Computed on the detrended Delta-f (the header's ``drift_removed``): the
+    approach branch's steepest slope, the area between the branches, and
+    their separation against the free-space noise and against what the PLL's
+    lag alone would make (:func:`hysteresis`).
+    """
+
+    max_slope_hz_per_m: float
+    loop_area_hz_m: float
+    hysteresis: Hysteresis
+    pll_time_constant_s: float
+
+    def header(self) -> dict[str, float]:
+        h = self.hysteresis
+        return {
+            "max_slope_hz_per_m": self.max_slope_hz_per_m,
+            "loop_area_hz_m": self.loop_area_hz_m,
+            "pll_time_constant_s": self.pll_time_constant_s,
+            "separation_hz": h.separation_hz,
+            "noise_std_hz": h.noise_std_hz,
+            "separation_sigma": h.separation_sigma,
+            "lag_separation_hz": h.lag_separation_hz,
+        }
+
+
+def curve_figures(cols: dict[str, np.ndarray], probe: ProbeParams) -> CurveFigures:
+    """:class:`CurveFigures` of a sweep's columns (``time_s``, ``z_ref_m``, ``z_m``, ``delta_f_detrended_hz``,
+    ``branch``), the detection level and the PLL's lag from ``probe``.
+
+    Raises
+    ------
+    AFMError
+        Too short a record for the slopes or the branches' bins.
+    """
+    z, df, branch = cols["z_m"], cols["delta_f_detrended_hz"], cols["branch"]
+    app = branch == APPROACH
+    lag_s = float(probe.pll_time_constant_s)
+    return CurveFigures(
+        max_slope_hz_per_m=piecewise_slopes(z[app], df[app]).max_slope_hz_per_m,
+        loop_area_hz_m=loop_area(z, df, branch),
+        hysteresis=hysteresis(
+            z,
+            df,
+            branch,
+            force_level_hz=probe.detection_hz,
+            speed_m_per_s=np.gradient(cols["z_ref_m"], cols["time_s"]),
+            lag_s=lag_s,
+        ),
+        pll_time_constant_s=lag_s,
+    )
+
+
 # --- one sweep on a simulator, with what only a simulator knows ------------------------------------------
 
 
@@ -578,17 +636,8 @@ def run_sweep(sim, req: SweepRequest, threshold_z_m: float | None, detection_z_m
         req.omega_rad_s,
         req.detrend,
     )
-    app = cols["branch"] == APPROACH
-    slopes = piecewise_slopes(cols["z_m"][app], cols["delta_f_detrended_hz"][app])
-    area = loop_area(cols["z_m"], cols["delta_f_detrended_hz"], cols["branch"])
-    hyst = hysteresis(
-        cols["z_m"],
-        cols["delta_f_detrended_hz"],
-        cols["branch"],
-        force_level_hz=probe.detection_hz,
-        speed_m_per_s=np.gradient(cols["z_ref_m"], cols["time_s"]),
-        lag_s=float(probe.pll_time_constant_s),
-    )
+    fig = curve_figures(cols, probe)
+    hyst, area = fig.hysteresis, fig.loop_area_hz_m
 
     meta: dict[str, object] = {
         "design": sim.design.name,
@@ -608,16 +657,10 @@ def run_sweep(sim, req: SweepRequest, threshold_z_m: float | None, detection_z_m
         "drift_removed": DRIFT_METHOD if req.detrend else "none",
         # the rate removed, under the key of the service's files: one reader for both
         "drift_removed_hz_per_s": detrend(cols["time_s"], cols["z_m"], cols["delta_f_hz"])[1] if req.detrend else 0.0,
-        "max_slope_hz_per_m": slopes.max_slope_hz_per_m,
-        "loop_area_hz_m": area,
         "touch_gap_m": touch,
         "min_true_gap_m": min_gap,
         "margin_m": min_gap - touch,
-        "pll_time_constant_s": float(probe.pll_time_constant_s),
-        "separation_hz": hyst.separation_hz,
-        "noise_std_hz": hyst.noise_std_hz,
-        "separation_sigma": hyst.separation_sigma,
-        "lag_separation_hz": hyst.lag_separation_hz,
+        **fig.header(),
         "source": "simulation (afm sweep)",
     }
     return SweepRun(
@@ -625,7 +668,7 @@ def run_sweep(sim, req: SweepRequest, threshold_z_m: float | None, detection_z_m
         columns=cols,
         metadata=meta,
         hysteresis=hyst,
-        max_slope_hz_per_m=slopes.max_slope_hz_per_m,
+        max_slope_hz_per_m=fig.max_slope_hz_per_m,
         loop_area_hz_m=area,
         center_m=center,
         touch_gap_m=touch,

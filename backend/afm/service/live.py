@@ -31,11 +31,11 @@ from concurrent.futures import TimeoutError as FutureTimeout
 import numpy as np
 
 from afm.errors import AFMError
-from afm.plans.sweep import loop_area, piecewise_slopes
+from afm.plans.sweep import curve_figures, drift_line, remove_drift
+from afm.simulation.probe import ProbeParams, load_probe
 from afm.store import Store
 from afm.store.db import StoreError, to_json
 from afm_shared.schemas import SWEEP_RECORDED_COLUMNS
-from afm_shared.sweep_csv import APPROACH
 
 log = logging.getLogger("afm.service")
 
@@ -290,9 +290,11 @@ class SweepRecorder:
         design_id: str | None,
         model_desc: object,
         events: EventHub | None = None,
+        probe: ProbeParams | None = None,
     ):
         self.store, self.writer, self.sweep_id, self.events = store, writer, sweep_id, events
         self.params, self.design_id, self.model_desc = params, design_id, model_desc
+        self.probe = probe  # the detection level and the PLL's lag of the curve's analysis (default: bundled)
         self._buf: list[dict[str, np.ndarray]] = []
         self._n = 0
         self._index = 0
@@ -386,11 +388,11 @@ class SweepRecorder:
         summary = dict(summary)
         try:
             cols = self.store.sweeps.read_columns(self.sweep_id)
-            approach = cols["branch"] == APPROACH
-            summary["max_slope_hz_per_m"] = piecewise_slopes(
-                cols["z_m"][approach], cols["delta_f_hz"][approach]
-            ).max_slope_hz_per_m
-            summary["loop_area_hz_m"] = loop_area(cols["z_m"], cols["delta_f_hz"], cols["branch"])
+            # on the Delta-f the CSV gives detrended (its drift fitted on the whole record, as there), with the
+            # figures afm sweep's files give
+            line = drift_line(cols["time_s"], cols["z_m"], cols["delta_f_hz"])
+            cols["delta_f_detrended_hz"] = remove_drift(cols["time_s"], cols["delta_f_hz"], line)
+            summary.update(curve_figures(cols, self.probe or load_probe()).header())
         except AFMError as exc:  # too short a record: the verdict still goes in
             summary["analysis"] = str(exc)
         if self.fault is not None:  # the loop's verdict is kept, after the reason the record is incomplete

@@ -349,6 +349,11 @@ class RemoteTarget(EventSource):
         """The target fields of ``GET /api/health``."""
         return self.stats().health(self.online, self.state().mode)
 
+    @property
+    def probe(self) -> ProbeParams:
+        """The probe the uploaded safety limits come from, and the service's analysis of a sweep."""
+        return self._probe
+
     def model_description(self) -> dict:
         """What runs the loop (stored with every sweep): this address and the target's own description."""
         return {"target": "tcp", "address": self.address, "remote": dict(self._description)}

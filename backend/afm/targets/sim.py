@@ -39,6 +39,7 @@ from afm.realtime import normal_scheduling, request_real_time
 from afm.simulation import kernel as kn
 from afm.simulation.config import SimConfig, load_sim_config, stage_limits
 from afm.simulation.engine import SimulationDiverged, Simulator
+from afm.simulation.probe import ProbeParams
 from afm.targets.target import (
     CommandRefused,
     EventSource,
@@ -534,6 +535,11 @@ class SimTarget(EventSource):
             "sim_speed": self.speed,
             "loop_scheduling": self.scheduling,
         }
+
+    @property
+    def probe(self) -> ProbeParams:
+        """The simulated probe: the loop's safety limits, and the service's analysis of a sweep."""
+        return self.sim.probe
 
     def model_description(self) -> dict:
         m = self.sim.model

@@ -22,6 +22,7 @@ from afm.analysis.implementation import implemented_loop_radius
 from afm.design import controller_from_doc, models_from_doc
 from afm.errors import AFMError, SpecError
 from afm.plans.sweep import SweepSink
+from afm.simulation.probe import ProbeParams
 from afm_shared.schemas import DesignDocument, LoopState, SweepRequest, SwitchInfo
 from afm_shared.schemas.loop import TELEMETRY_COLUMNS
 
@@ -154,6 +155,9 @@ class Target(Protocol):
     def state(self) -> LoopState: ...
 
     def stats(self) -> LoopStats: ...
+
+    @property
+    def probe(self) -> ProbeParams: ...
 
     def subscribe(self, callback: Callable[[dict], None]) -> Callable[[], None]: ...
 

@@ -211,7 +211,9 @@ class SweepSummary(_Msg):
     omega_rad_s: float
     amplitude_m: float
     cycles: int
-    center_m: float | None
+    center_m: float | None = Field(
+        description="centre of the sine: as asked, or where the landing put it (null: a record from before it was kept)"
+    )
     n_samples: int
     message: str = ""
     max_slope_hz_per_m: float | None = Field(default=None, description="steepest slope of the approach branch")

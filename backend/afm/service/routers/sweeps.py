@@ -64,11 +64,14 @@ def start_sweep(
         st.design_id,
         target.model_description(),
         events=request.app.state.events,  # a failed write is announced as a storage_fault event
+        probe=target.probe,
     )
     try:
         center = target.start_sweep(body, sweep_id, rec)
     except CommandRefused as exc:
         raise HTTPException(409, str(exc)) from None
+    # the centre it runs at (as afm sweep's files give it), and whether it was asked for or left to the landing
+    rec.params.update(center_m=center, center_from="landing" if body.center_m is None else "request")
     rec.open()  # a store that cannot take the sweep marks it failed (GET says why): never an error, it runs
     # through the writer: a full disk leaves the audit record out (a storage_fault event says so), not the answer
     request.app.state.events.record(
@@ -89,7 +92,9 @@ def list_sweeps(store: StoreDep) -> list[SweepSummary]:
     "/{sweep_id}.csv",
     summary="A sweep's approach/retract curve as CSV",
     description="Commented metadata header (state, `partial: true` unless the sweep ran to its end, units, "
-    "design, sweep parameters, model, start time), then "
+    "design, sweep parameters with the centre it ran at, model, start time, drift removed, and the curve's figures "
+    "as `afm sweep` gives them: max_slope_hz_per_m, loop_area_hz_m, separation_hz, noise_std_hz, separation_sigma, "
+    "lag_separation_hz), then "
     "time_s, z_ref_m, z_m, delta_f_hz, delta_f_detrended_hz, u_v, branch, cycle.",
     response_class=Response,
     responses={200: {"content": {"text/csv": {}}}, **NOT_FOUND},
@@ -110,6 +115,7 @@ def sweep_csv(sweep_id: SweepId, store: StoreDep) -> Response:
         "message": " ".join(rec.message.split()),  # one line, whatever the target wrote
         "design_id": rec.design_id, "model": rec.model_desc,
         **{k: v for k, v in rec.params.items()},
+        "range_m": 2 * rec.params["amplitude_m"],  # the peak-to-peak, as afm sweep's files give it beside A
         "start_time": dt.datetime.fromtimestamp(rec.created_at, dt.UTC).isoformat(timespec="seconds"),
         "drift_removed": DRIFT_METHOD, "drift_removed_hz_per_s": drift,  # as afm sweep's files say it
         **{k: v for k, v in rec.summary.items()},

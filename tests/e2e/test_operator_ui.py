@@ -132,6 +132,8 @@ def test_a_sweep_runs_and_its_csv_downloads(safe_stack: Stack, browser, tmp_path
     expect(ui.hook("curve-title")).to_have_attribute("data-sweep", sweep_id, timeout=15_000)
     expect(ui.hook("sweep-metrics")).to_contain_text("steepest slope")
     expect(ui.hook("sweep-metrics")).to_contain_text("margin to touching")
+    expect(ui.hook("sweep-metrics")).to_contain_text("branch separation")
+    expect(ui.hook("sweep-metrics")).to_contain_text("centre")
     assert ui.curve_points("Delta-f vs z") >= 8
     expect(ui.hook("tip")).to_have_attribute("data-felt", "1")
 

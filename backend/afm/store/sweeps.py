@@ -63,6 +63,8 @@ class SweepRecord:
             message=self.message,
             max_slope_hz_per_m=self.summary.get("max_slope_hz_per_m"),
             loop_area_hz_m=self.summary.get("loop_area_hz_m"),
+            separation_hz=self.summary.get("separation_hz"),
+            separation_sigma=self.summary.get("separation_sigma"),
             margin_m=self.summary.get("margin_m"),
         )
 

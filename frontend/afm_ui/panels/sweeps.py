@@ -125,12 +125,23 @@ class ForceCurve:
 
 
 def metrics_html(s: SweepSummary) -> str:
-    """Steepest slope, loop area and (simulated target) margin to touching of a finished sweep."""
+    """Centre, steepest slope, loop area, branch separation and (simulated target) margin to touching of a sweep.
+
+    >>> s = SweepSummary(sweep_id="sw-1", state="done", created_at=0.0, design_id=None, omega_rad_s=0.5,
+    ...                  amplitude_m=1e-7, cycles=1, center_m=8.1e-7, n_samples=10, separation_hz=0.012,
+    ...                  separation_sigma=3.4)
+    >>> "centre <b>810.0 nm</b>" in metrics_html(s) and "separation <b>0.012 Hz</b> (3.4 sigma" in metrics_html(s)
+    True
+    """
     parts = []
+    if s.center_m is not None:
+        parts.append(f"centre <b>{d.length(s.center_m)}</b>")
     if s.max_slope_hz_per_m is not None:
         parts.append(f"steepest slope <b>{s.max_slope_hz_per_m:.3g} Hz/m</b>")
     if s.loop_area_hz_m is not None:
         parts.append(f"loop area <b>{s.loop_area_hz_m:.3g} Hz&middot;m</b>")
+    if s.separation_hz is not None and s.separation_sigma is not None and math.isfinite(s.separation_sigma):
+        parts.append(f"branch separation <b>{s.separation_hz:.3g} Hz</b> ({s.separation_sigma:.2g} sigma of the noise)")
     if s.margin_m is not None:
         parts.append(f"margin to touching <b>{d.length(s.margin_m)}</b> (simulated true gap)")
     if not parts:

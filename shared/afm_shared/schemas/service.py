@@ -220,6 +220,12 @@ class SweepSummary(_Msg):
     loop_area_hz_m: float | None = Field(
         default=None, description="area between the approach and retract branches (the hysteresis of Fig. 19)"
     )
+    separation_hz: float | None = Field(
+        default=None, description="largest difference of the branches' mean Delta-f at one position (detrended)"
+    )
+    separation_sigma: float | None = Field(
+        default=None, description="that separation in standard deviations of the free-space noise"
+    )
     margin_m: float | None = Field(
         default=None,
         description="simulated target only: the smallest true tip-sample gap less the touch gap (> 0: never touched)",

@@ -126,6 +126,9 @@ class SafetyLimits(_Msg):
     setpoint_max_hz: float
 
 
+#: the unit of the API's wall-clock times (``created_at``, ``send_time``, ...; the loop's own time is ``time_s``)
+UNIX_TIME = "unix time, s since 1970-01-01 UTC"
+
 #: ``target_kind`` of the loop's state and of the health: what the loop runs on
 TARGET_KIND = (
     "what the loop runs on: 'sim' the simulated AFM (in the service's process, or in one of its own with "
@@ -193,7 +196,7 @@ class EventMsg(_Msg):
         "storage_fault",
     ]
     time_s: float = Field(description="loop time of the event (s)")
-    wall_time: float = Field(description="unix time when the service saw it")
+    wall_time: float = Field(description="when the service saw it: " + UNIX_TIME)
     message: str
     detail: dict = {}
 
@@ -211,8 +214,8 @@ class TelemetryFrame(_Msg):
     seq: int
     first_sample: int
     dt_s: float = Field(description="time between two entries after decimation")
-    send_time: float = Field(description="unix time the frame left the service")
-    sample_wall_time: float = Field(description="unix time at which the newest sample of the frame was produced")
+    send_time: float = Field(description="when the frame left the service: " + UNIX_TIME)
+    sample_wall_time: float = Field(description="when the newest sample of the frame was produced: " + UNIX_TIME)
     overflow: bool
     dropped: int
     t_s: list[float]
@@ -248,8 +251,8 @@ class TelemetryBinaryHeader(_Msg):
     seq: int
     first_sample: int
     dt_s: float
-    send_time: float
-    sample_wall_time: float
+    send_time: float = Field(description="when the frame left the service: " + UNIX_TIME)
+    sample_wall_time: float = Field(description="when the newest sample of the frame was produced: " + UNIX_TIME)
     overflow: bool
     dropped: int
     n: int = Field(ge=0, description="samples in every column")

@@ -9,7 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from .design_spec import DesignSpec
 from .inputs import InputModel
-from .loop import TARGET_KIND
+from .loop import TARGET_KIND, UNIX_TIME
 
 #: the bundled design presets (``afm/data/presets/<name>.json``; a test keeps the two lists equal)
 PresetName = Literal["paper"]
@@ -109,14 +109,14 @@ class JobResponse(_Msg):
     progress: float = Field(ge=0, le=1)
     message: str
     result_id: str | None = None
-    created_at: float
-    finished_at: float | None = None
+    created_at: float = Field(description=UNIX_TIME)
+    finished_at: float | None = Field(default=None, description=UNIX_TIME)
 
 
 class DesignSummary(_Msg):
     design_id: str
     name: str
-    created_at: float
+    created_at: float = Field(description=UNIX_TIME)
     source: Literal["bundled", "job"]
     meets_specs: bool
     c1_order: int
@@ -206,7 +206,7 @@ class SweepCreated(_Msg):
 class SweepSummary(_Msg):
     sweep_id: str
     state: SweepStateName
-    created_at: float
+    created_at: float = Field(description=UNIX_TIME)
     design_id: str | None
     omega_rad_s: float
     amplitude_m: float
@@ -241,7 +241,7 @@ class LeaseInfo(_Msg):
 
     held: bool
     holder: str | None = Field(default=None, description="X-AFM-Client name of the holder")
-    expires_at: float | None = Field(default=None, description="unix time at which the lease lapses")
+    expires_at: float | None = Field(default=None, description="when the lease lapses: " + UNIX_TIME)
     expires_in_s: float | None = Field(default=None, description="seconds left on the lease")
     duration_s: float = Field(description="lease length granted by each control request")
 
@@ -310,8 +310,8 @@ class IdentificationStatus(_Msg):
     run_id: str | None = None
     stage: str | None = None
     message: str = ""
-    started_at: float | None = Field(default=None, description="unix time")
-    finished_at: float | None = Field(default=None, description="unix time")
+    started_at: float | None = Field(default=None, description=UNIX_TIME)
+    finished_at: float | None = Field(default=None, description=UNIX_TIME)
     instrument_s: float | None = Field(default=None, description="the experiments' time on the instrument")
     actuator: dict | None = Field(default=None, description="the identified afm-actuator/1 model (state done)")
     summary: list[str] = Field(default=[], description="the fit in a few lines: stage, modes, gain range, delay")

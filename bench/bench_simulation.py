@@ -5,9 +5,11 @@ cost against the arithmetic lower bound of the state update.
 
 from __future__ import annotations
 
+import math
 import os
 import subprocess
 import sys
+import time
 
 import control
 import numba
@@ -116,23 +118,30 @@ EFFECTS = ("hysteresis", "true_delay", "quantisation", "sensor_noise", "drift", 
 
 
 def per_effect(design, cfg, repeat: int) -> dict[str, float]:
-    """Seconds per sample (the fastest of ``repeat`` runs) with every effect on, each one off in turn, all off.
+    """Seconds per sample (the fastest of ``repeat`` rounds) with every effect on, each one off in turn, all off.
 
     Where a sample's time goes: ``probe`` off also takes the PLL, the crash guard's estimator and the
-    sensor supervision of Delta-f out of the loop.
+    sensor supervision of Delta-f out of the loop. The variants run in turn within each round (as
+    ``bench/kernel_ab.py`` does): this VM's speed changes by up to 2x within minutes, which timing one variant
+    after the other showed as an effect (every effect on: 391 ns beside 208-215 with one off, 2026-12-24).
     """
     variants = {"all": cfg, "linear": cfg.linear()}
     for name in EFFECTS:
         variants[f"without {name}"] = cfg.model_copy(
             update={name: getattr(cfg, name).model_copy(update={"enabled": False})}
         )
-    out = {}
+    sims = {}
     for label, c in variants.items():
-        sim = Simulator(design, config=c, decimation=50)
+        sims[label] = sim = Simulator(design, config=c, decimation=50)
         sim.set_reference("hold", value=0.5e-6)
         sim.advance(2000)
-        out[label] = timed(lambda s=sim: s.advance(50_000), repeat=repeat)["min_s"] / 50_000  # the least disturbed
-    return out
+    best = dict.fromkeys(sims, math.inf)
+    for _ in range(repeat):
+        for label, sim in sims.items():
+            t0 = time.perf_counter()
+            sim.advance(50_000)
+            best[label] = min(best[label], time.perf_counter() - t0)  # the least disturbed
+    return {label: s / 50_000 for label, s in best.items()}
 
 
 def main(quick: bool = False) -> dict:

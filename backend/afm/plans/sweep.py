@@ -551,14 +551,24 @@ class SweepRun:
     text: str
     columns: dict[str, np.ndarray]
     metadata: dict[str, object]
-    hysteresis: Hysteresis
-    max_slope_hz_per_m: float
-    loop_area_hz_m: float
+    figures: CurveFigures
     center_m: float
     touch_gap_m: float
     min_true_gap_m: float
     margin_m: float
     state: str
+
+    @property
+    def hysteresis(self) -> Hysteresis:
+        return self.figures.hysteresis
+
+    @property
+    def max_slope_hz_per_m(self) -> float:
+        return self.figures.max_slope_hz_per_m
+
+    @property
+    def loop_area_hz_m(self) -> float:
+        return self.figures.loop_area_hz_m
 
     def report(self) -> dict[str, object]:
         """The numbers of the sweep as JSON-ready values (SI units)."""
@@ -637,7 +647,6 @@ def run_sweep(sim, req: SweepRequest, threshold_z_m: float | None, detection_z_m
         req.detrend,
     )
     fig = curve_figures(cols, probe)
-    hyst, area = fig.hysteresis, fig.loop_area_hz_m
 
     meta: dict[str, object] = {
         "design": sim.design.name,
@@ -667,9 +676,7 @@ def run_sweep(sim, req: SweepRequest, threshold_z_m: float | None, detection_z_m
         text=write_sweep_csv(cols, meta),
         columns=cols,
         metadata=meta,
-        hysteresis=hyst,
-        max_slope_hz_per_m=fig.max_slope_hz_per_m,
-        loop_area_hz_m=area,
+        figures=fig,
         center_m=center,
         touch_gap_m=touch,
         min_true_gap_m=min_gap,

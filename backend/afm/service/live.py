@@ -31,7 +31,7 @@ from concurrent.futures import TimeoutError as FutureTimeout
 import numpy as np
 
 from afm.errors import AFMError
-from afm.plans.sweep import curve_figures, drift_line, remove_drift
+from afm.plans.sweep import curve_figures, detrend
 from afm.simulation.probe import ProbeParams, load_probe
 from afm.store import Store
 from afm.store.db import StoreError, to_json
@@ -390,8 +390,7 @@ class SweepRecorder:
             cols = self.store.sweeps.read_columns(self.sweep_id)
             # on the Delta-f the CSV gives detrended (its drift fitted on the whole record, as there), with the
             # figures afm sweep's files give
-            line = drift_line(cols["time_s"], cols["z_m"], cols["delta_f_hz"])
-            cols["delta_f_detrended_hz"] = remove_drift(cols["time_s"], cols["delta_f_hz"], line)
+            cols["delta_f_detrended_hz"] = detrend(cols["time_s"], cols["z_m"], cols["delta_f_hz"])[0]
             summary.update(curve_figures(cols, self.probe or load_probe()).header())
         except AFMError as exc:  # too short a record: the verdict still goes in
             summary["analysis"] = str(exc)

@@ -423,9 +423,8 @@ class DesignSpec(_Strict):
         if (actuator_file is None) == (actuator_model is None):
             raise ValueError("give exactly one of actuator_file and actuator_model")
         if model_name is None:
-            model_name = str(actuator_model.get("name", "")) if actuator_model is not None else ""
-            model_name = model_name or PurePath(actuator_file or "").stem or "another actuator"
-        name = f"{self.name} on {' '.join(model_name.split())}"
+            model_name = str((actuator_model or {}).get("name") or PurePath(actuator_file or "").stem)
+        name = f"{self.name} on {' '.join(model_name.split()) or 'another actuator'}"
         return self.model_copy(
             update={
                 "name": name if len(name) <= 100 else name[:97] + "...",

@@ -25,6 +25,7 @@ import numpy as np
 import websockets
 from common import write
 
+from afm.service.settings import default_design_workers
 from afm_shared.schemas import split_binary_frame
 
 
@@ -55,12 +56,19 @@ def _serve(data: Path, max_telemetry_clients: int, loop_process: bool = False) -
 
 class Backend:
     def __init__(
-        self, data: Path, max_telemetry_clients: int | None = None, loop_process: bool = False, sim_speed: float = 1.0
+        self,
+        data: Path,
+        max_telemetry_clients: int | None = None,
+        loop_process: bool = False,
+        sim_speed: float = 1.0,
+        design_workers: int | None = None,
     ):
         env = {k: v for k, v in os.environ.items() if not k.startswith("AFM_")}
         args = [sys.executable, "-m", "afm.cli", "serve", "--port", "0", "--data", str(data)]
         args += ["--loop-process"] if loop_process else []
         args += ["--sim-speed", f"{sim_speed:g}"] if sim_speed != 1.0 else []
+        args += ["--design-workers", str(design_workers)] if design_workers is not None else []
+        self.design_workers = default_design_workers() if design_workers is None else design_workers
         if max_telemetry_clients is not None:
             args = [sys.executable, __file__, "--serve", str(data), str(max_telemetry_clients), str(int(loop_process))]
         self.proc = subprocess.Popen(
@@ -274,17 +282,35 @@ def slow_clients_rss(k: int, seconds: float, sim_speed: float = 4.0) -> dict:
 
 
 def misses_during_synthesis(b: Backend, seconds: float) -> dict:
+    """The loop's deadline misses while paper-preset design jobs run back to back for ``seconds``.
+
+    A job takes a fraction of the window: the next one is submitted as soon as one has finished, so that the
+    whole window is under a synthesis's load. ``design_workers``: the processes each job scored with (the
+    service's default unless the backend was started with another).
+    """
     before = b.health()["deadline_misses"]
     h = {"Authorization": f"Bearer {b.token}", "X-AFM-Client": "bench"}
-    job = httpx.post(f"{b.url}/api/designs", json={"preset": "paper"}, headers=h).json()["job_id"]
+
+    def submit() -> str:
+        r = httpx.post(f"{b.url}/api/designs", json={"preset": "paper"}, headers=h)
+        assert r.status_code == 202, r.text
+        h["X-AFM-Lease"] = r.headers["X-AFM-Lease"]  # the control lease the first submission was granted
+        return r.json()["job_id"]
+
     t0 = time.monotonic()
-    state = "queued"
+    job, done, state = submit(), 0, "queued"
     while time.monotonic() - t0 < seconds:
         state = httpx.get(f"{b.url}/api/jobs/{job}").json()["state"]
-        time.sleep(0.5)
+        if state in ("done", "failed", "cancelled"):
+            done += state == "done"
+            job, state = submit(), "queued"
+        time.sleep(0.2)
     after = b.health()
+    httpx.delete(f"{b.url}/api/jobs/{job}", headers=h)  # the one still running when the window ends
     return {
         "window_s": seconds,
+        "design_workers": b.design_workers,
+        "jobs_done": done,
         "job_state_at_end": state,
         "deadline_misses": after["deadline_misses"] - before,
         "worst_lateness_s": after["worst_lateness_s"],
@@ -322,9 +348,11 @@ def main(quick: bool = False) -> dict:
 if __name__ == "__main__":
     if sys.argv[1:2] == ["--serve"]:
         _serve(Path(sys.argv[2]), int(sys.argv[3]), sys.argv[4] == "1")
-    elif sys.argv[1:2] == ["--synthesis"]:  # only the deadline misses during a paper-preset job, 60 s
+    elif sys.argv[1:2] == ["--synthesis"]:  # only the deadline misses during paper-preset jobs, 60 s
+        # [--loop-process] [--design-workers N]
+        workers = int(sys.argv[sys.argv.index("--design-workers") + 1]) if "--design-workers" in sys.argv else None
         with tempfile.TemporaryDirectory() as d:
-            backend = Backend(Path(d), loop_process="--loop-process" in sys.argv)
+            backend = Backend(Path(d), loop_process="--loop-process" in sys.argv, design_workers=workers)
             try:
                 time.sleep(2.0)
                 print(json.dumps(misses_during_synthesis(backend, 60.0) | {"health": backend.health()}, indent=1))

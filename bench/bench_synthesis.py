@@ -1,5 +1,8 @@
 """Synthesis benchmarks: the paper preset end to end; the 90-model analysis vs python-control.
 
+The paper preset is timed as ``afm design`` runs it (its candidates scored by one process per
+core, :func:`afm.synthesis.robustify.scoring_map`) and in one process.
+
 The peer is the straightforward python-control way of the same analysis:
 per model ``ss``, closed loop, ``step_response`` on a 0.4 s grid of 4001
 points and ``step_info`` (5 % band).
@@ -15,6 +18,7 @@ import numpy as np
 from common import counting, timed, write
 
 from afm.analysis import step_analysis
+from afm.children import usable_cores
 from afm.design import controller_from_doc, load_design, load_preset, models_from_doc, run_design
 from afm.model.controller import closed_loop
 
@@ -71,9 +75,13 @@ def main(quick: bool = False) -> dict:
     step_analysis(grid, ctl, horizon_s=0.4, n_steps=4000)  # compile the kernel
     ours = timed(lambda: step_analysis(grid, ctl, horizon_s=0.4, n_steps=4000), repeat=5 if quick else 20)
     peer = timed(lambda: python_control_analysis(grid, ctl), repeat=1 if quick else 3)
-    preset = timed(lambda: run_design(load_preset("paper")), repeat=1 if quick else 3)
+    workers = usable_cores()  # what `afm design` and the service's design jobs use
+    preset = timed(lambda: run_design(load_preset("paper"), workers=workers), repeat=1 if quick else 3)
+    serial = timed(lambda: run_design(load_preset("paper"), workers=1), repeat=1 if quick else 3)
     res = {
         "paper_preset_end_to_end": preset,
+        "paper_preset_workers": workers,
+        "paper_preset_one_process": serial,
         "step_analysis_90_models": ours,
         "python_control_step_analysis_90_models": peer,
         "analysis_speedup_vs_python_control": peer["median_s"] / ours["median_s"],

@@ -47,6 +47,7 @@ import httpx
 from common import write
 
 from afm.service.jobs import DESIGN_WORKER_NICENESS
+from afm.service.settings import default_design_workers
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository root: the e2e suite's browser set-up
 from tests.e2e.conftest import CHROMIUM_ARGS, free_port, install_chromium
@@ -155,11 +156,13 @@ CONDITIONS = (("quiet", False), ("quiet", True), ("synthesis", False), ("synthes
 
 class SynthesisLoad:
     """Keeps a paper-preset synthesis running beside the UI (``afm design``, one after the other), as a control
-    engineer's design job loads the machine: at the priority the service gives its design workers (nice 10). A
-    process of its own: the tab holds the control lease, which a design job of the service would need."""
+    engineer's design job loads the machine: at the priority and with the scoring processes the service gives
+    its design jobs (nice 10, a core left to the loop). A process of its own: the tab holds the control lease,
+    which a design job of the service would need."""
 
     def __init__(self, out: Path):
-        self._args = [str(BIN / "afm"), "design", "--preset", "paper", "--out", str(out), "--quiet"]
+        workers = ["--workers", str(default_design_workers())]
+        self._args = [str(BIN / "afm"), "design", "--preset", "paper", *workers, "--out", str(out), "--quiet"]
         self._stop = threading.Event()
         self._proc: subprocess.Popen | None = None
         self.jobs = 0

@@ -40,7 +40,14 @@ def main() -> None:
     say("| benchmark | median (s) | min (s) | max (s) | runs |")
     say("|---|---|---|---|---|")
     s = bench_synthesis.main(quick)
-    say(_row("paper preset end to end (c1, c2, Cp1, Cp2, PID, H-inf, 90-model analysis)", s["paper_preset_end_to_end"]))
+    n = s["paper_preset_workers"]
+    say(
+        _row(
+            f"paper preset end to end (c1, c2, Cp1, Cp2, PID, H-inf, 90-model analysis), {n} scoring process(es)",
+            s["paper_preset_end_to_end"],
+        )
+    )
+    say(_row("same in one process", s["paper_preset_one_process"]))
     say(_row("90-model step analysis of one controller (ours)", s["step_analysis_90_models"]))
     say(_row("same with python-control (ss, step_response, step_info)", s["python_control_step_analysis_90_models"]))
     m = bench_simulation.main(quick)
@@ -51,15 +58,19 @@ def main() -> None:
     say(_row("same with python-control input_output_response", peer))
     say("")
     say(f"- analysis speed-up vs python-control (same run): {s['analysis_speedup_vs_python_control']:.0f}x")
-    design_ratio = s["paper_preset_end_to_end"]["median_s"] / s["python_control_step_analysis_90_models"]["median_s"]
-    say(f"- the paper preset's design against one python-control 90-model analysis (same run): {design_ratio:.1f}x")
     ev, peer_s = s["paper_preset_eigenvalue_work"], s["python_control_step_analysis_90_models"]["median_s"]
+    design_ratio = s["paper_preset_end_to_end"]["median_s"] / peer_s
+    serial_ratio = s["paper_preset_one_process"]["median_s"] / peer_s
+    say(
+        f"- the paper preset's design against one python-control 90-model analysis (same run): {design_ratio:.1f}x "
+        f"with {n} scoring process(es), {serial_ratio:.1f}x in one"
+    )
     shapes = ", ".join(f"{k} {v['s']:.2f} s in {v['calls']} calls" for k, v in list(ev["by_shape"].items())[:3])
     say(
         f"- what bounds the design instead: its candidates' stability checks, LAPACK's eigenvalues "
-        f"{ev['eigvals_s']:.2f} s of {ev['design_s']:.2f} s ({ev['eigvals_calls']} calls; {shapes}), alone "
-        f"{ev['eigvals_s'] / peer_s:.1f}x one python-control analysis: a floor for this search, which only "
-        "scoring fewer candidates lowers"
+        f"{ev['eigvals_s']:.2f} s of {ev['design_s']:.2f} s in one process ({ev['eigvals_calls']} calls; {shapes}), "
+        f"alone {ev['eigvals_s'] / peer_s:.1f}x one python-control analysis, {ev['eigvals_s'] / peer_s / n:.1f}x "
+        f"shared by {n} processes at best: a floor for this search, which only scoring fewer candidates lowers"
     )
     say(
         f"- simulation: real-time factor {m['real_time_factor']:.0f}x; speed-up vs python-control "
@@ -123,9 +134,10 @@ def main() -> None:
         )
     y = v["synthesis"]
     say(
-        f"- loop deadline misses (more than 5 ms behind real time) during {y['window_s']:.0f} s with a "
-        f"paper-preset synthesis job: {y['deadline_misses']} (worst lateness since the service started, "
-        f"telemetry runs included: {y['worst_lateness_s'] * 1e3:.1f} ms)"
+        f"- loop deadline misses (more than 5 ms behind real time) during {y['window_s']:.0f} s of paper-preset "
+        f"synthesis jobs run back to back ({y['jobs_done']} done, each on {y['design_workers']} scoring process(es)): "
+        f"{y['deadline_misses']} (worst lateness since the service started, telemetry runs included: "
+        f"{y['worst_lateness_s'] * 1e3:.1f} ms)"
     )
     sec = bench_security.main(quick)
     for name, what in (

@@ -20,6 +20,9 @@ import sys
 
 _PR_SET_PDEATHSIG = 1
 
+#: the most worker processes one task may start (a design's scoring workers, a robustness study's Dask workers)
+MAX_WORKERS = 256
+
 
 def die_with_parent(parent_pid: int) -> None:
     """Called in the child: SIGTERM when ``parent_pid`` dies; exit at once if it already has."""
@@ -27,6 +30,17 @@ def die_with_parent(parent_pid: int) -> None:
         ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
     if os.getppid() != parent_pid:  # the parent died before the request took effect
         os._exit(1)
+
+
+def usable_cores() -> int:
+    """The CPU cores this process may run on (its affinity on Linux, else the machine's count).
+
+    >>> usable_cores() >= 1
+    True
+    """
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
 
 
 def start_child(args: list[str], **popen) -> subprocess.Popen:

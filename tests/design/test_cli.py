@@ -13,6 +13,7 @@ from afm.design import default_design_path, load_design, load_preset
 from afm.design.spec import on_actuator_file
 from afm.model.actuator import default_actuator_path
 from afm_shared.schemas import DesignSpec
+from tests.service.conftest import small_spec
 
 REL = 1e-5
 _NUMBER = re.compile(r"[-+]?\d+(?:\.\d+)?(?:e[-+]?\d+)?")
@@ -134,6 +135,7 @@ def test_analyze_montecarlo(tmp_path):
         (["design", "--preset", "paper", "--out", "/no/such/dir/d.json"], "does not exist"),
         (["design", "--preset", "paper", "--actuator", "missing.json"], "missing.json"),
         (["design", "--preset", "paper", "--actuator", "NOT_A_MODEL"], "not-a-model.json: name: Field required"),
+        (["design", "--preset", "paper", "--workers", "0"], "--workers must be between 1 and 256, got 0"),
         (["analyze", "missing.json", "--montecarlo", "5", "--out", "mc.json"], "does not exist"),
         (["analyze", "DESIGN", "--montecarlo", "0", "--out", "mc.json"], "--montecarlo"),
         (["analyze", "DESIGN", "--montecarlo", "ten", "--out", "mc.json"], "invalid int value"),
@@ -160,6 +162,18 @@ def test_a_spec_on_another_actuator_is_named_after_it(tmp_path):
     model["name"] = "x" * 200  # the spec's name has at most 100 characters, as a spec file's
     long = load_preset("paper").designing_on(actuator_model=model)
     assert DesignSpec.model_validate(long.model_dump()).name == long.name and len(long.name) == 100
+
+
+def test_the_design_does_not_depend_on_how_many_processes_score_its_candidates(tmp_path):
+    # two iterations: the second, robustified one scores on the corners, as implemented and on the margin models
+    (tmp_path / "small.json").write_text(json.dumps(small_spec(maxiter=3, max_iterations=2)))
+    docs = []
+    for workers in (1, 3):
+        out = tmp_path / f"workers-{workers}.json"
+        r = afm("design", "--spec", "small.json", "--workers", str(workers), "--out", out.name, "--quiet", cwd=tmp_path)
+        assert f"({workers} process" in r.stdout and out.exists(), r.stderr
+        docs.append(out.read_bytes())
+    assert docs[0] == docs[1]
 
 
 def test_a_malformed_design_file_is_refused(tmp_path):

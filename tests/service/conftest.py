@@ -222,6 +222,23 @@ def small_spec(name: str = "small", maxiter: int = 1, popsize: int = 4, max_iter
     ).model_dump(mode="json")
 
 
+def alive(pid: int) -> bool:
+    """Whether ``pid`` is a process that has not ended (a zombie has)."""
+    try:
+        return (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def scoring_workers_of(worker: int, timeout_s: float = 120.0) -> set[int]:
+    """The processes a design job's worker forked to score a search's candidates, once it has."""
+    deadline = time.monotonic() + timeout_s
+    while not (found := spawned_workers(worker)):  # forked from a spawned worker: its command line too
+        assert time.monotonic() < deadline, "the job's worker forked no scoring workers"
+        time.sleep(0.02)
+    return found
+
+
 def spawned_workers(pid: int) -> set[int]:
     """Live multiprocessing worker processes (not the resource tracker) whose parent is ``pid``."""
     out = set()

@@ -14,12 +14,15 @@ import pytest
 from afm.design import dumps_design, parse_design
 from afm.service.jobs import DESIGN_WORKER_NICENESS, DESIGN_WORKER_OOM_SCORE_ADJ
 
-from .conftest import serve_in_thread, small_spec, spawned_workers, wait_job
+from .conftest import alive, scoring_workers_of, serve_in_thread, small_spec, spawned_workers, wait_job
+
+#: processes a job's worker forks to score its candidates (whatever the machine's cores)
+SCORING_WORKERS = 2
 
 
 @pytest.fixture(scope="module")
 def service(tmp_path_factory):
-    with serve_in_thread(tmp_path_factory.mktemp("jobs") / "data") as svc:
+    with serve_in_thread(tmp_path_factory.mktemp("jobs") / "data", design_workers=SCORING_WORKERS) as svc:
         yield svc
 
 
@@ -76,12 +79,14 @@ def test_cancelling_a_running_job_terminates_its_worker(service, api):
     wait_job(api, job_id, until=lambda s: s != "queued")
     workers = spawned_workers(os.getpid()) - before
     assert len(workers) == 1
+    scoring = scoring_workers_of(next(iter(workers)))
+    assert 1 <= len(scoring) <= SCORING_WORKERS
     r = api.delete(f"/api/jobs/{job_id}")
     assert r.status_code == 200, r.text
     assert r.json()["state"] == "cancelled" and r.json()["message"] == "cancelled by jobs-tests"
     deadline = time.monotonic() + 10
-    while workers & spawned_workers(os.getpid()):
-        assert time.monotonic() < deadline, "the worker process is still alive"
+    while workers & spawned_workers(os.getpid()) or any(alive(pid) for pid in scoring):
+        assert time.monotonic() < deadline, "the worker process or one of its scoring workers is still alive"
         time.sleep(0.05)
     time.sleep(0.3)  # the runner has settled the job by now: it must stay cancelled
     assert api.get(f"/api/jobs/{job_id}").json()["state"] == "cancelled"
@@ -111,8 +116,16 @@ def test_a_worker_killed_as_memory_runs_out_fails_its_job_saying_so(service, api
         assert time.monotonic() < deadline, f"oom_score_adj {_proc_value(worker, 'oom_score_adj')}"
         time.sleep(0.05)
     assert _proc_value(worker, "nice") == min(os.nice(0) + DESIGN_WORKER_NICENESS, 19)  # 19: the lowest there is
+    scoring = scoring_workers_of(worker)
+    for pid in scoring:  # they share the worker's place: low priority, first to go
+        assert _proc_value(pid, "nice") in (None, _proc_value(worker, "nice"))
+        assert _proc_value(pid, "oom_score_adj") in (None, DESIGN_WORKER_OOM_SCORE_ADJ)
     os.kill(worker, signal.SIGKILL)  # what the kernel does when the machine runs out of memory
     job = wait_job(api, job_id)[-1]
+    deadline = time.monotonic() + 10
+    while any(alive(pid) for pid in scoring):  # a worker that cannot clean up still takes them along
+        assert time.monotonic() < deadline, "a scoring worker outlived its job's worker"
+        time.sleep(0.05)
     assert job["state"] == "failed" and job["result_id"] is None
     assert (
         job["message"]

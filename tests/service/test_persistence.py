@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
-from .conftest import serve_cli, serve_in_thread, small_spec, spawned_workers, wait_job
+from .conftest import alive, scoring_workers_of, serve_cli, serve_in_thread, small_spec, spawned_workers, wait_job
 
 
 def test_designs_jobs_and_token_survive_a_restart(tmp_path):
@@ -39,27 +38,20 @@ def test_stopping_the_service_fails_its_running_job_as_interrupted(tmp_path):
 
 def test_a_killed_service_takes_its_worker_along_and_the_job_is_failed_at_restart(tmp_path):
     data = tmp_path / "data"
-    with serve_cli(data) as svc, svc.client() as api:
+    with serve_cli(data, "--design-workers", "2") as svc, svc.client() as api:
         job_id = api.post("/api/designs", json={"preset": "paper"}).json()["job_id"]
         wait_job(api, job_id, until=lambda s: s == "running")
         workers = spawned_workers(svc.process.pid)
         assert len(workers) == 1
+        workers |= scoring_workers_of(next(iter(workers)))  # and the processes it forked
         svc.process.kill()  # no shutdown at all: as in a crash or a power cut of the PC
         svc.process.wait()
     deadline = time.monotonic() + 10
-    while any(_alive(pid) for pid in workers):
-        assert time.monotonic() < deadline, "the orphaned worker still runs"
+    while any(alive(pid) for pid in workers):
+        assert time.monotonic() < deadline, "the orphaned worker or one of its scoring workers still runs"
         time.sleep(0.05)
 
     with serve_cli(data) as svc, svc.client() as api:
         job = api.get(f"/api/jobs/{job_id}").json()
         assert (job["state"], job["message"]) == ("failed", "interrupted by a service restart")
         assert job["finished_at"] is not None
-
-
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"

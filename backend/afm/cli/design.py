@@ -6,6 +6,7 @@ import json
 import time
 from pathlib import Path
 
+from afm.children import MAX_WORKERS, usable_cores
 from afm.cli import check_output_file
 from afm.cli.progress import ProgressPrinter
 from afm.errors import AFMError
@@ -24,6 +25,13 @@ def register(sub) -> None:
     )
     p.add_argument("--out", type=Path, help="write the design document (JSON) here")
     p.add_argument("--report", type=Path, metavar="DIR", help="write PNG figures (pole maps, step responses)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        metavar="N",
+        help="processes scoring the pole searches' candidates (default: the cores this process may use); "
+        "the design does not depend on it",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(run=run_design_cmd)
 
@@ -43,15 +51,18 @@ def run_design_cmd(args) -> int:
     from afm.design.report import write_report
     from afm.design.spec import on_actuator_file
 
+    workers = usable_cores() if args.workers is None else args.workers
+    if not 1 <= workers <= MAX_WORKERS:
+        raise AFMError(f"--workers must be between 1 and {MAX_WORKERS}, got {workers}")
     check_output_file(args.out)
     spec = load_preset(args.preset) if args.preset else load_spec(args.spec)
     if args.actuator is not None:
         spec = on_actuator_file(spec, args.actuator)
     t0 = time.perf_counter()
-    doc = run_design(spec, progress=ProgressPrinter(args.quiet)).to_document()
+    doc = run_design(spec, workers=workers, progress=ProgressPrinter(args.quiet)).to_document()
     elapsed = time.perf_counter() - t0
     print("\n".join(doc.summary))
-    print(f"synthesis and analysis took {elapsed:.1f} s")
+    print(f"synthesis and analysis took {elapsed:.1f} s ({workers} process{'es' if workers > 1 else ''})")
     if args.out:
         save_design(doc, args.out)
         print(f"design written to {args.out}")

@@ -6,6 +6,7 @@ import json
 import time
 from pathlib import Path
 
+from afm.children import MAX_WORKERS
 from afm.errors import AFMError
 
 
@@ -32,8 +33,8 @@ def run_robustness_cmd(args) -> int:
         raise AFMError(f"--n must be between 1 and 10000000, got {args.n}")
     if not 0 <= args.widen <= 5:
         raise AFMError(f"--widen must be between 0 and 5, got {args.widen}")
-    if not 1 <= args.workers <= 256:
-        raise AFMError(f"--workers must be between 1 and 256, got {args.workers}")
+    if not 1 <= args.workers <= MAX_WORKERS:
+        raise AFMError(f"--workers must be between 1 and {MAX_WORKERS}, got {args.workers}")
     if args.scheduler is not None and not args.scheduler.startswith("tcp://"):
         raise AFMError(f"--scheduler must look like tcp://HOST:PORT, got {args.scheduler!r}")
     doc = load_design(args.design)

@@ -66,6 +66,13 @@ def register(sub) -> None:
         help="how long operator control lasts without a command from its holder (default 30 s, at most 3600)",
     )
     p.add_argument(
+        "--design-workers",
+        type=int,
+        metavar="N",
+        help="processes a design job uses to score its candidates, at the job's low priority "
+        "(default: the cores the service may use but one, left to the live loop; at least 1)",
+    )
+    p.add_argument(
         "--allowed-host",
         action="append",
         metavar="NAME",
@@ -103,6 +110,7 @@ def run_serve_cmd(args) -> int:
         sim_speed=args.sim_speed,
         loop_process=args.loop_process,
         lease_s=args.lease_s,
+        design_workers=args.design_workers,
         allowed_hosts=tuple(args.allowed_host) if args.allowed_host else None,
     )
     if settings.sim_file is not None:  # a bad file is exit 2 before anything is bound or imported

@@ -332,7 +332,8 @@ def run_design(spec: DesignSpec, *, workers: int = 1, progress: Progress | None 
     spec : DesignSpec
         e.g. :func:`afm.design.spec.load_preset` ``("paper")``.
     workers : int
-        Processes used by the pole searches (the result does not depend on it).
+        Processes scoring the pole searches' candidates, forked from this one
+        (:func:`afm.synthesis.robustify.scoring_map`); the result does not depend on it.
     progress : callable(fraction, message), optional
 
     Returns

@@ -91,7 +91,7 @@ def create_app(settings: Settings, target: object | None = None, *, live_loop: b
     except BaseException:
         store.close()
         raise
-    runner = JobRunner(store, time_limit_s=settings.job_time_limit_s)
+    runner = JobRunner(store, time_limit_s=settings.job_time_limit_s, workers=settings.design_workers)
     writer = Writer()
     hub = EventHub(store, writer)
     safety = ThreadPoolExecutor(max_workers=2, thread_name_prefix="afm-retract")

@@ -5,9 +5,12 @@ process, it would hold the GIL against the live loop's thread; so every job
 gets a fresh process (``spawn`` context: no copy of the service's threads,
 sockets or database connections), started at a lower scheduling priority
 so that on a 2-core machine the loop still wins the CPU. One job runs at a
-time; the others wait in order. The worker reports over a pipe: progress
-messages, then the design document or an error. A fresh process per job
-also makes cancelling simple: the process is terminated.
+time; the others wait in order. The worker forks the processes that score
+its searches' candidates (``Settings.design_workers``: a core is left to
+the loop), which inherit its priority and die with it. The worker reports
+over a pipe: progress messages, then the design document or an error. A
+fresh process per job also makes cancelling simple: the process is
+terminated.
 
 The jobs table is the truth: a job's state is written there by this module
 only, under one lock, so a job cannot be both cancelled and done.
@@ -15,6 +18,7 @@ only, under one lock, so a job cannot be both cancelled and done.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import json
 import logging
@@ -66,7 +70,7 @@ class QueueFull(AFMError):
     """A client has as many unfinished jobs as it may have (the service answers 429)."""
 
 
-def design_worker(spec_json: str, conn: Connection, parent_pid: int) -> None:
+def design_worker(spec_json: str, conn: Connection, parent_pid: int, workers: int = 1) -> None:
     """Body of a worker process: synthesise the design and report over ``conn``.
 
     Messages: ``("progress", fraction, message)`` any number of times, then
@@ -88,7 +92,8 @@ def design_worker(spec_json: str, conn: Connection, parent_pid: int) -> None:
         conn.send(("progress", float(fraction), message))
 
     try:
-        doc = run_design(parse_spec(json.loads(spec_json), "spec"), progress=progress).to_document()
+        # the scoring workers are forked from here: they share this process's priority and die with it
+        doc = run_design(parse_spec(json.loads(spec_json), "spec"), workers=workers, progress=progress).to_document()
         conn.send(("done", dumps_design(doc), asdict(DesignMeta.of(doc))))
     except AFMError as exc:
         conn.send(("failed", str(exc)))
@@ -132,6 +137,9 @@ class JobRunner:
         Wall time a job may run (from its worker's start); a job still
         running then has its worker terminated, as a cancel does, and fails
         saying so. None: no limit.
+    workers : int
+        Processes the worker forks to score a search's candidates
+        (:func:`afm.synthesis.robustify.scoring_map`); they die with it.
 
     Notes
     -----
@@ -141,9 +149,10 @@ class JobRunner:
     ``loop.call_soon_threadsafe`` rather than doing slow work in them.
     """
 
-    def __init__(self, store: Store, *, context: str = "spawn", time_limit_s: float | None = None):
+    def __init__(self, store: Store, *, context: str = "spawn", time_limit_s: float | None = None, workers: int = 1):
         self._store = store
         self._time_limit_s = time_limit_s
+        self._workers = workers
         self._active: dict[str, str] = {}  # job id -> origin, of the jobs queued or running (under _lock)
         self._ctx = multiprocessing.get_context(context)
         self._pending: queue.SimpleQueue[str | None] = queue.SimpleQueue()
@@ -160,6 +169,14 @@ class JobRunner:
     def start(self) -> None:
         self._thread = threading.Thread(target=self._dispatch, name="afm-design-jobs", daemon=True)
         self._thread.start()
+        # the worker is not a daemonic process (see _run): a service leaving without close() must still end it,
+        # and before multiprocessing's own exit handler, which would wait for it (handlers run last in first)
+        atexit.register(self._end_worker)
+
+    def _end_worker(self) -> None:
+        with self._lock:
+            if self._running is not None:
+                self._running.process.terminate()
 
     def active_count(self, origin: str) -> int:
         """Jobs of ``origin`` queued or running."""
@@ -220,10 +237,10 @@ class JobRunner:
 
     def close(self, timeout_s: float = 10.0) -> None:
         """Stop: terminate a running worker (its job fails as interrupted) and end the thread."""
+        atexit.unregister(self._end_worker)
         with self._lock:
             self._closing = True
-            if self._running is not None:
-                self._running.process.terminate()
+        self._end_worker()
         self._pending.put(None)
         if self._thread is not None:
             self._thread.join(timeout_s)
@@ -248,9 +265,12 @@ class JobRunner:
             receiver, sender = self._ctx.Pipe(duplex=False)
             proc = self._ctx.Process(
                 target=design_worker,
-                args=(json.dumps(rec.spec), sender, os.getpid()),
+                args=(json.dumps(rec.spec), sender, os.getpid(), self._workers),
                 name=f"afm-design-{job_id[:8]}",
-                daemon=True,
+                # not daemonic: a daemonic process may not start processes, and the worker forks its scoring
+                # workers. It still ends with the service: terminated by close() or at exit, and sent SIGTERM by
+                # the kernel if the service is killed (die_with_parent)
+                daemon=False,
             )
             proc.start()
             sender.close()  # the worker holds the only write end: its exit is our EOF

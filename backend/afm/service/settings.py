@@ -11,10 +11,11 @@ import math
 import os
 import re
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+from afm.children import MAX_WORKERS, usable_cores
 from afm.errors import AFMError
 from afm_shared.paths import OPERATOR_TOKEN_FILE, default_data_dir
 
@@ -65,6 +66,11 @@ def parse_target(text: str) -> TargetSpec:
 #: fastest pace of the simulated instrument: at 10 the loop computes 500 000 samples per second, a tenth of
 #: one core (README, Benchmarks), and the operator can still follow it
 MAX_SIM_SPEED = 10.0
+
+
+def default_design_workers() -> int:
+    """Processes a design job scores with: the cores this process may use but one, left to the live loop (>= 1)."""
+    return max(1, usable_cores() - 1)
 
 
 @dataclass(frozen=True)
@@ -121,6 +127,11 @@ class Settings:
     job_time_limit_s : float
         Wall time a design job may run; then it is stopped and failed
         saying so (the paper preset takes about 11 s on 2 cores).
+    design_workers : int
+        Processes scoring a design job's candidates, at the job's low
+        priority; the design does not depend on their number. Default: the
+        cores the service may use but one, which is left to the live loop
+        and the service (at least 1: on 2 cores, 1).
     max_jobs_per_client : int
         Design jobs one ``X-AFM-Client`` may have queued or running; more
         are a 429 with ``Retry-After``.
@@ -150,6 +161,7 @@ class Settings:
     max_sweep_duration_s: float = 600.0
     max_sweep_samples: int = 3_000_000
     job_time_limit_s: float = 600.0
+    design_workers: int = field(default_factory=default_design_workers)
     max_jobs_per_client: int = 4
     max_telemetry_clients: int = 16
 
@@ -223,6 +235,7 @@ _LIMITS: dict[str, tuple[float, float, bool]] = {
     "max_sweep_duration_s": (1.0, 86400.0, False),
     "max_sweep_samples": (1000, 100_000_000, True),
     "job_time_limit_s": (1.0, 86400.0, False),
+    "design_workers": (1, MAX_WORKERS, True),
     "max_jobs_per_client": (1, 1000, True),
     "max_telemetry_clients": (1, 10000, True),
 }

@@ -25,8 +25,11 @@ early on the corner models of the box before the full set is analysed.
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Callable
+import multiprocessing
+import os
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -36,6 +39,7 @@ from afm.analysis.closed_loop import stack_closed_loops
 from afm.analysis.implementation import ImplementedLoops, implemented_loop_radius
 from afm.analysis.specs import check_specs, worst_model
 from afm.analysis.step import StepAnalysis, step_analysis
+from afm.children import die_with_parent
 from afm.errors import SpecError
 from afm.model.controller import Controller
 from afm.model.plant import ModelSet, PlantModel
@@ -313,6 +317,49 @@ class ControllerResult:
     report: str
 
 
+#: the objective of the search this process scores candidates for, when it is a forked scoring worker
+_FORKED_OBJECTIVE: Objective | None = None
+
+
+def _score_in_fork(x) -> float:
+    return _FORKED_OBJECTIVE(x)
+
+
+@contextlib.contextmanager
+def scoring_map(obj: Objective, workers: int) -> Iterator[Callable | int]:
+    """What scores a generation of candidates: ``workers`` forked processes, or 1 (this process).
+
+    The processes are forked once per search with the objective already in their memory, and each
+    generation sends them only the candidates' vectors. scipy's own ``workers=N`` pickles the
+    objective (its models and prepared implemented loops, some 200 kB) with every chunk of every
+    generation and rebuilds it in the worker, which costs the search a good part of the second
+    core's gain (README, Benchmarks). A candidate's score is computed by the same code on the same
+    data either way, so the design does not depend on ``workers``. Where processes cannot be forked
+    (not POSIX) the search runs in this process.
+
+    The workers die with this process (a cancelled design job is terminated) and are ended when
+    the search ends, however it ends.
+    """
+    global _FORKED_OBJECTIVE
+    if workers <= 1 or "fork" not in multiprocessing.get_all_start_methods():
+        yield 1
+        return
+    _FORKED_OBJECTIVE = obj  # inherited by the forked workers; nothing of it is sent to them
+    pool = multiprocessing.get_context("fork").Pool(workers, initializer=die_with_parent, initargs=(os.getpid(),))
+
+    def score_population(_func, candidates) -> list[float]:
+        xs = list(candidates)
+        # a few chunks per worker: candidates rejected early cost a tenth of those analysed on every model
+        return pool.map(_score_in_fork, xs, chunksize=max(1, len(xs) // (4 * workers)))
+
+    try:
+        yield score_population
+    finally:
+        pool.terminate()
+        pool.join()
+        _FORKED_OBJECTIVE = None
+
+
 def _search(
     obj: Objective,
     x0: np.ndarray,
@@ -346,21 +393,22 @@ def _search(
         if f <= target or (f <= 1.0 and state["stall"] >= patience):
             raise StopIteration
 
-    res = scipy.optimize.differential_evolution(
-        obj,
-        obj.free.bounds,
-        seed=seed,
-        popsize=s.popsize,
-        maxiter=s.maxiter,
-        tol=0.0,
-        atol=0.0,
-        polish=False,
-        init="latinhypercube",
-        x0=np.clip(x0, *np.array(obj.free.bounds).T),
-        updating="deferred",
-        workers=workers if workers > 1 else 1,
-        callback=callback,
-    )
+    with scoring_map(obj, workers) as score_population:
+        res = scipy.optimize.differential_evolution(
+            obj,
+            obj.free.bounds,
+            seed=seed,
+            popsize=s.popsize,
+            maxiter=s.maxiter,
+            tol=0.0,
+            atol=0.0,
+            polish=False,
+            init="latinhypercube",
+            x0=np.clip(x0, *np.array(obj.free.bounds).T),
+            updating="deferred",  # a generation is scored as a whole: in parallel, and the same for any workers
+            workers=score_population,
+            callback=callback,
+        )
     return res.x, int(res.nfev)
 
 

@@ -1,0 +1,39 @@
+"""The pole searches score a generation of candidates in forked processes that never outlive the search."""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+
+import numpy as np
+import pytest
+
+from afm.synthesis.robustify import scoring_map
+
+
+def test_candidates_are_scored_in_forked_workers_in_order_and_the_workers_end_with_the_search():
+    here = os.getpid()
+    # the objective reaches the workers by fork, not by pickling: a lambda that could not be pickled serves
+    with scoring_map(lambda x: (os.getpid(), float(x[0])), 2) as score:
+        out = score(None, (np.array([float(i)]) for i in range(40)))
+        workers = set(multiprocessing.active_children())
+    assert [v for _, v in out] == [float(i) for i in range(40)]  # each score in its candidate's place
+    pids = {pid for pid, _ in out}
+    assert here not in pids and 1 <= len(pids) <= 2
+    assert {p.pid for p in workers} >= pids
+    assert not any(p.is_alive() for p in workers)  # ended with the search
+
+
+def test_one_worker_scores_in_this_process():
+    with scoring_map(lambda x: 0.0, 1) as score:
+        assert score == 1  # scipy's own serial evaluation
+
+
+def test_an_error_in_a_worker_reaches_the_search_and_the_workers_still_end():
+    def fails(x):
+        raise RuntimeError(f"candidate {x[0]:g} cannot be scored")
+
+    with pytest.raises(RuntimeError, match="candidate"), scoring_map(fails, 2) as score:
+        workers = set(multiprocessing.active_children())
+        score(None, [np.zeros(1)] * 4)
+    assert workers and not any(p.is_alive() for p in workers)

@@ -1,7 +1,8 @@
 """Synthesis benchmarks: the paper preset end to end; the 90-model analysis vs python-control.
 
 The paper preset is timed as ``afm design`` runs it (its candidates scored by one process per
-core, :func:`afm.synthesis.robustify.scoring_map`) and in one process.
+core, :func:`afm.synthesis.robustify.scoring_map`) and in one process, in turn with the peer's
+analysis within each round.
 
 The peer is the straightforward python-control way of the same analysis:
 per model ``ss``, closed loop, ``step_response`` on a 0.4 s grid of 4001
@@ -15,7 +16,7 @@ import time
 
 import control
 import numpy as np
-from common import counting, timed, write
+from common import counting, timed, timed_in_turn, write
 
 from afm.analysis import step_analysis
 from afm.children import usable_cores
@@ -74,14 +75,21 @@ def main(quick: bool = False) -> dict:
     ctl = controller_from_doc(doc.c1)
     step_analysis(grid, ctl, horizon_s=0.4, n_steps=4000)  # compile the kernel
     ours = timed(lambda: step_analysis(grid, ctl, horizon_s=0.4, n_steps=4000), repeat=5 if quick else 20)
-    peer = timed(lambda: python_control_analysis(grid, ctl), repeat=1 if quick else 3)
     workers = usable_cores()  # what `afm design` and the service's design jobs use
-    preset = timed(lambda: run_design(load_preset("paper"), workers=workers), repeat=1 if quick else 3)
-    serial = timed(lambda: run_design(load_preset("paper"), workers=1), repeat=1 if quick else 3)
+    # in turn within each round: the design's ratio to python-control's analysis is taken in the same minutes
+    t = timed_in_turn(
+        {
+            "preset": lambda: run_design(load_preset("paper"), workers=workers),
+            "one_process": lambda: run_design(load_preset("paper"), workers=1),
+            "python_control": lambda: python_control_analysis(grid, ctl),
+        },
+        repeat=1 if quick else 3,
+    )
+    peer = t["python_control"]
     res = {
-        "paper_preset_end_to_end": preset,
+        "paper_preset_end_to_end": t["preset"],
         "paper_preset_workers": workers,
-        "paper_preset_one_process": serial,
+        "paper_preset_one_process": t["one_process"],
         "step_analysis_90_models": ours,
         "python_control_step_analysis_90_models": peer,
         "analysis_speedup_vs_python_control": peer["median_s"] / ours["median_s"],

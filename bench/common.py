@@ -21,7 +21,26 @@ def timed(fn: Callable[[], object], repeat: int) -> dict:
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
-    return {"median_s": statistics.median(times), "min_s": min(times), "max_s": max(times), "runs": repeat}
+    return _summary(times)
+
+
+def timed_in_turn(fns: dict[str, Callable[[], object]], repeat: int) -> dict[str, dict]:
+    """:func:`timed` of each of ``fns``, called in turn within each of ``repeat`` rounds.
+
+    For figures that are compared with each other: this VM's speed changes by up to 2x within minutes, which
+    timings taken one after the other would report as a difference between the functions.
+    """
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(repeat):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t0)
+    return {name: _summary(t) for name, t in times.items()}
+
+
+def _summary(times: list[float]) -> dict:
+    return {"median_s": statistics.median(times), "min_s": min(times), "max_s": max(times), "runs": len(times)}
 
 
 def counting(fn: Callable, label, seconds: dict, calls: dict) -> Callable:

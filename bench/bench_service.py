@@ -205,17 +205,30 @@ def _steal_jiffies() -> list[int]:
         return [int(line.split()[8]) for line in f if line.startswith("cpu") and not line.startswith("cpu ")]
 
 
+def _major_faults(pid: int) -> int:
+    """Page faults that read from disk, of ``pid`` and every process under it (``/proc/PID/stat``, field 12)."""
+    try:
+        total = int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[9])
+        children = [int(c) for t in Path(f"/proc/{pid}/task").iterdir() for c in (t / "children").read_text().split()]
+    except (FileNotFoundError, ProcessLookupError):  # it ended meanwhile
+        return 0
+    return total + sum(_major_faults(c) for c in children)
+
+
 def misses_and_steal(seconds: float, clients: int = 1, window_s: float = 0.15) -> dict:
     """The loop in its own process, ``clients`` at 1 kHz: when its misses come, and when the hypervisor steals.
 
     Health and ``/proc/stat`` polled every 20 ms; a miss counts as near a steal when one of the CPUs lost time
-    within ``window_s`` of it; ``chance`` is the fraction of random instants as near one.
+    within ``window_s`` of it; ``chance`` is the fraction of random instants as near one. ``major_faults``: the
+    service's and the loop process's page faults that waited for the disk meanwhile (memory paged out, which
+    would stall the loop as a steal does).
     """
     with tempfile.TemporaryDirectory() as d:
         b = Backend(Path(d), max_telemetry_clients=clients + 8, loop_process=True)
         try:
             misses, steals = [], []
             last_m, last_s = b.health()["deadline_misses"], _steal_jiffies()
+            faults_before = _major_faults(b.proc.pid)
             done = threading.Event()
 
             def watch() -> None:
@@ -234,6 +247,7 @@ def misses_and_steal(seconds: float, clients: int = 1, window_s: float = 0.15) -
             asyncio.run(_clients(b.url, clients, seconds, 1000.0))
             done.set()
             w.join()
+            major_faults = _major_faults(b.proc.pid) - faults_before
         finally:
             b.stop()
     near = sum(any(abs(m - s) <= window_s for s in steals) for m in misses)
@@ -241,7 +255,7 @@ def misses_and_steal(seconds: float, clients: int = 1, window_s: float = 0.15) -
     t0, t1 = (min(misses + steals), max(misses + steals)) if misses and steals else (0.0, 1.0)
     chance = float(np.mean([any(abs(r - s) <= window_s for s in steals) for r in rng.uniform(t0, t1, 1000)]))
     return {"seconds": seconds, "clients": clients, "misses": len(misses), "steal_events": len(steals),
-            "misses_near_steal": near, "chance": chance}  # fmt: skip
+            "misses_near_steal": near, "chance": chance, "major_faults": major_faults}  # fmt: skip
 
 
 async def _slow_client(url: str, stop: asyncio.Event) -> None:

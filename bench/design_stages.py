@@ -2,7 +2,8 @@
 
 Usage: ``python bench/design_stages.py``. Wraps the functions the search's objective
 (:class:`afm.synthesis.robustify.Objective`) calls, runs one paper-preset design, prints the
-seconds and calls per stage, most first (the stages nest: a radius includes its eigenvalues).
+seconds and calls per stage, most first (the stages nest: a radius includes its eigenvalues, a
+candidate's whole score every stage of it).
 A diagnostic, not a benchmark: the wrappers add their own small cost.
 """
 
@@ -31,6 +32,8 @@ def main() -> None:
         setattr(rb, name, _timed(name, getattr(rb, name)))
     rb.ImplementedLoops.radius = _timed(lambda self, ctl: f"implemented radius, {self.g} models",
                                         rb.ImplementedLoops.radius)  # fmt: skip
+    # the whole of a candidate's score: what the search's scoring processes share; the rest of the design runs in one
+    rb.Objective.__call__ = _timed("a candidate's score, whole (Objective)", rb.Objective.__call__)
     eigvals = np.linalg.eigvals
     rb.np.linalg.eigvals = _timed(lambda a: f"eigvals {np.shape(a)}", eigvals)
     try:

@@ -126,7 +126,7 @@ class Settings:
         in the store, 230 MB of CSV).
     job_time_limit_s : float
         Wall time a design job may run; then it is stopped and failed
-        saying so (the paper preset takes about 11 s on 2 cores).
+        saying so (the paper preset takes about 9 s on 2 cores).
     design_workers : int
         Processes scoring a design job's candidates, at the job's low
         priority; the design does not depend on their number. Default: the

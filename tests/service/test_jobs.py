@@ -135,6 +135,34 @@ def test_a_worker_killed_as_memory_runs_out_fails_its_job_saying_so(service, api
     assert wait_job(api, next_job)[-1]["state"] == "done"  # the runner goes on with the queue
 
 
+def test_a_scoring_worker_killed_fails_its_job_saying_so_instead_of_leaving_it_waiting(service, api):
+    """The out-of-memory killer may take one of the processes scoring a search's candidates instead of the job's
+    worker: the search must fail then (the old pool waited for that process's scores until the job's time limit)."""
+    before = spawned_workers(os.getpid())
+    job_id = api.post("/api/designs", json={"preset": "paper"}).json()["job_id"]
+    wait_job(api, job_id, until=lambda s: s != "queued")
+    (worker,) = spawned_workers(os.getpid()) - before
+    seen, killed = scoring_workers_of(worker), set()
+    deadline = time.monotonic() + 300
+    while (job := api.get(f"/api/jobs/{job_id}").json())["state"] == "running":
+        # a search forks its own scoring workers: one killed as its search ends takes no scores with it, so kill
+        # the next search's until one dies holding scores
+        assert time.monotonic() < deadline, "the job went on running with its scoring workers killed"
+        scoring = spawned_workers(worker) - killed
+        seen |= scoring
+        if scoring:
+            pid = min(scoring)
+            os.kill(pid, signal.SIGKILL)
+            killed.add(pid)
+        time.sleep(0.5)
+    assert job["state"] == "failed" and job["result_id"] is None, job
+    assert "a process scoring the search's candidates ended abruptly" in job["message"], job["message"]
+    deadline = time.monotonic() + 10
+    while any(alive(pid) for pid in seen | {worker}):  # the worker and its other scoring workers ended too
+        assert time.monotonic() < deadline, "a worker outlived its failed job"
+        time.sleep(0.05)
+
+
 def test_jobs_run_one_at_a_time_and_a_queued_one_can_be_cancelled(api):
     first = api.post("/api/designs", json={"spec": small_spec()}).json()["job_id"]
     spec = copy.deepcopy(small_spec())

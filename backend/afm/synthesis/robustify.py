@@ -30,6 +30,8 @@ import math
 import multiprocessing
 import os
 from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -40,7 +42,7 @@ from afm.analysis.implementation import ImplementedLoops, implemented_loop_radiu
 from afm.analysis.specs import check_specs, worst_model
 from afm.analysis.step import StepAnalysis, step_analysis
 from afm.children import die_with_parent
-from afm.errors import SpecError
+from afm.errors import SpecError, SynthesisError
 from afm.model.controller import Controller
 from afm.model.plant import ModelSet, PlantModel
 from afm.synthesis.compensator import design_compensator
@@ -338,25 +340,34 @@ def scoring_map(obj: Objective, workers: int) -> Iterator[Callable | int]:
     (not POSIX) the search runs in this process.
 
     The workers die with this process (a cancelled design job is terminated) and are ended when
-    the search ends, however it ends.
+    the search ends, however it ends. A worker that dies (the out-of-memory killer takes the
+    largest of a design job's processes) fails the search with :class:`SynthesisError` instead of
+    leaving it waiting for the scores that worker had.
     """
     global _FORKED_OBJECTIVE
     if workers <= 1 or "fork" not in multiprocessing.get_all_start_methods():
         yield 1
         return
     _FORKED_OBJECTIVE = obj  # inherited by the forked workers; nothing of it is sent to them
-    pool = multiprocessing.get_context("fork").Pool(workers, initializer=die_with_parent, initargs=(os.getpid(),))
+    pool = ProcessPoolExecutor(
+        workers, mp_context=multiprocessing.get_context("fork"), initializer=die_with_parent, initargs=(os.getpid(),)
+    )
 
     def score_population(_func, candidates) -> list[float]:
         xs = list(candidates)
-        # a few chunks per worker: candidates rejected early cost a tenth of those analysed on every model
-        return pool.map(_score_in_fork, xs, chunksize=max(1, len(xs) // (4 * workers)))
+        try:
+            # a few chunks per worker: candidates rejected early cost a tenth of those analysed on every model
+            return list(pool.map(_score_in_fork, xs, chunksize=max(1, len(xs) // (4 * workers))))
+        except BrokenProcessPool as exc:
+            raise SynthesisError(
+                "a process scoring the search's candidates ended abruptly (killed, e.g. by the out-of-memory "
+                "killer); the design was stopped"
+            ) from exc
 
     try:
         yield score_population
     finally:
-        pool.terminate()
-        pool.join()
+        pool.shutdown(wait=True, cancel_futures=True)
         _FORKED_OBJECTIVE = None
 
 

@@ -20,7 +20,7 @@ import afm.targets.remote as remote
 from afm.design import load_design
 from afm.targets.loop_process import LoopProcessTarget
 from afm.targets.sim import SimTarget
-from afm.targets.target import CommandRefused, check_runs_at
+from afm.targets.target import CommandRefused, TargetOffline, check_runs_at
 from afm_shared.schemas import EventMsg
 from tests.service.conftest import SIM_SPEED
 from tests.targets.conftest import WIDE_LIMITS_REFUSAL, WRONG_SIGN_REFUSAL, wide_limits_design, wrong_sign_design
@@ -50,30 +50,47 @@ def test_the_simulated_target_refuses_it_and_runs_on_with_its_design():
         target.stop()
 
 
-def test_the_loop_process_refuses_it_even_when_the_services_check_is_taken_away(monkeypatch):
-    target = LoopProcessTarget(load_design(), "paper-default")
-    try:
-        target.start()
-        deadline = time.monotonic() + 60
-        while not target.online:
-            assert time.monotonic() < deadline, "the loop process did not come online"
-            time.sleep(0.05)
-        with pytest.raises(CommandRefused, match=WRONG_SIGN_REFUSAL):  # the service's side, before anything is sent
-            target.load_design(wrong_sign_design(), "wrong-sign")
-        monkeypatch.setattr(remote, "check_runs_at", lambda *args: None)
-        with pytest.raises(CommandRefused, match=WRONG_SIGN_REFUSAL):  # the target's own, in the other process
-            target.load_design(wrong_sign_design(), "wrong-sign")
-        assert target.state().design_id == "paper-default" and target.state().mode == "retracted"
-    finally:
-        target.stop()
-
-
 def _wait(what: str, check, timeout_s: float = 60.0):
     deadline = time.monotonic() + timeout_s
     while not (value := check()):
         assert time.monotonic() < deadline, f"{what}: not after {timeout_s:g} s"
         time.sleep(0.05)
     return value
+
+
+def _load_once_online(target: LoopProcessTarget, design, design_id: str, timeout_s: float = 120.0) -> None:
+    """``target.load_design`` over a link that is up. On a loaded machine the emulator may drop a link that went
+    quiet for half a second (its watchdog: the tip retracts) and the link reconnects by itself; these tests look
+    for a refusal, and a link lost meanwhile is not one, so the upload is tried again once the link is back."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        _wait("the loop process online", lambda: target.online)
+        try:
+            return target.load_design(design, design_id)
+        except TargetOffline:
+            assert time.monotonic() < deadline, f"the link went offline at every upload for {timeout_s:g} s"
+
+
+def _retracted_on(target: LoopProcessTarget, design_id: str) -> None:
+    """The loop process runs ``design_id``, the tip retracted (read once the link is up)."""
+    _wait(
+        f"the loop process online, retracted, on {design_id}",
+        lambda: target.online and (target.state().design_id, target.state().mode) == (design_id, "retracted"),
+    )
+
+
+def test_the_loop_process_refuses_it_even_when_the_services_check_is_taken_away(monkeypatch):
+    target = LoopProcessTarget(load_design(), "paper-default")
+    try:
+        target.start()
+        with pytest.raises(CommandRefused, match=WRONG_SIGN_REFUSAL):  # the service's side, before anything is sent
+            _load_once_online(target, wrong_sign_design(), "wrong-sign")
+        monkeypatch.setattr(remote, "check_runs_at", lambda *args: None)
+        with pytest.raises(CommandRefused, match=WRONG_SIGN_REFUSAL):  # the target's own, in the other process
+            _load_once_online(target, wrong_sign_design(), "wrong-sign")
+        _retracted_on(target, "paper-default")
+    finally:
+        target.stop()
 
 
 def test_a_loop_process_started_with_it_runs_the_fallback_and_says_why():
@@ -136,10 +153,10 @@ def test_the_emulator_refuses_an_upload_whose_safety_limits_widen_its_stages():
     target = LoopProcessTarget(load_design(), "paper-default")
     try:
         target.start()
-        _wait("the loop process online", lambda: target.online)
         with pytest.raises(CommandRefused, match="design wide: the upload's safety limits " + WIDE_LIMITS_REFUSAL):
-            target.load_design(wide_limits_design(), "wide")
-        st = target.state()
-        assert (st.design_id, st.limits.u_max_v, st.limits.fine_travel_m) == ("paper-default", 100, 1.5e-6)
+            _load_once_online(target, wide_limits_design(), "wide")
+        _retracted_on(target, "paper-default")
+        lim = target.state().limits
+        assert (lim.u_max_v, lim.fine_travel_m) == (100, 1.5e-6)
     finally:
         target.stop()

@@ -5,16 +5,14 @@ cost against the arithmetic lower bound of the state update.
 
 from __future__ import annotations
 
-import math
 import os
 import subprocess
 import sys
-import time
 
 import control
 import numba
 import numpy as np
-from common import timed, write
+from common import timed, timed_in_turn, write
 
 from afm.blas_threads import THREAD_VARIABLES
 from afm.design import controller_from_doc, load_design, model_from_doc, models_from_doc
@@ -135,13 +133,8 @@ def per_effect(design, cfg, repeat: int) -> dict[str, float]:
         sims[label] = sim = Simulator(design, config=c, decimation=50)
         sim.set_reference("hold", value=0.5e-6)
         sim.advance(2000)
-    best = dict.fromkeys(sims, math.inf)
-    for _ in range(repeat):
-        for label, sim in sims.items():
-            t0 = time.perf_counter()
-            sim.advance(50_000)
-            best[label] = min(best[label], time.perf_counter() - t0)  # the least disturbed
-    return {label: s / 50_000 for label, s in best.items()}
+    rounds = timed_in_turn({label: (lambda sim=sim: sim.advance(50_000)) for label, sim in sims.items()}, repeat)
+    return {label: r["min_s"] / 50_000 for label, r in rounds.items()}  # the least disturbed round
 
 
 def main(quick: bool = False) -> dict:

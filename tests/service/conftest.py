@@ -28,6 +28,7 @@ from fastapi import FastAPI
 from afm.design import load_preset
 from afm.service.app import create_app
 from afm.service.settings import Settings
+from tests.processes import children
 
 TERMINAL = {"done", "failed", "cancelled"}
 #: pace of the simulated AFM in the tests' services (``--sim-speed``): the same physics, plans and records in
@@ -222,14 +223,6 @@ def small_spec(name: str = "small", maxiter: int = 1, popsize: int = 4, max_iter
     ).model_dump(mode="json")
 
 
-def alive(pid: int) -> bool:
-    """Whether ``pid`` is a process that has not ended (a zombie has)."""
-    try:
-        return (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
-
-
 def scoring_workers_of(worker: int, timeout_s: float = 120.0) -> set[int]:
     """The processes a design job's worker forked to score a search's candidates, once it has."""
     deadline = time.monotonic() + timeout_s
@@ -241,13 +234,4 @@ def scoring_workers_of(worker: int, timeout_s: float = 120.0) -> set[int]:
 
 def spawned_workers(pid: int) -> set[int]:
     """Live multiprocessing worker processes (not the resource tracker) whose parent is ``pid``."""
-    out = set()
-    for proc in Path("/proc").glob("[0-9]*"):
-        try:
-            fields = (proc / "stat").read_text().rsplit(")", 1)[1].split()
-            cmdline = (proc / "cmdline").read_bytes()
-        except OSError:
-            continue  # the process ended while we looked
-        if int(fields[1]) == pid and fields[0] != "Z" and b"spawn_main" in cmdline:
-            out.add(int(proc.name))
-    return out
+    return {child for child, cmdline in children(pid) if "spawn_main" in cmdline}

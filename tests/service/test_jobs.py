@@ -13,8 +13,9 @@ import pytest
 
 from afm.design import dumps_design, parse_design
 from afm.service.jobs import DESIGN_WORKER_NICENESS, DESIGN_WORKER_OOM_SCORE_ADJ
+from tests.processes import alive
 
-from .conftest import alive, scoring_workers_of, serve_in_thread, small_spec, spawned_workers, wait_job
+from .conftest import scoring_workers_of, serve_in_thread, small_spec, spawned_workers, wait_job
 
 #: processes a job's worker forks to score its candidates (whatever the machine's cores)
 SCORING_WORKERS = 2

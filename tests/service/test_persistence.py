@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import time
 
-from .conftest import alive, scoring_workers_of, serve_cli, serve_in_thread, small_spec, spawned_workers, wait_job
+from tests.processes import alive
+
+from .conftest import scoring_workers_of, serve_cli, serve_in_thread, small_spec, spawned_workers, wait_job
 
 
 def test_designs_jobs_and_token_survive_a_restart(tmp_path):

@@ -11,7 +11,7 @@ import pytest
 
 from afm.errors import SynthesisError
 from afm.synthesis.robustify import scoring_map
-from tests.service.conftest import alive
+from tests.processes import alive
 
 
 def test_candidates_are_scored_in_forked_workers_in_order_and_the_workers_end_with_the_search():

@@ -38,11 +38,13 @@ def eigenvalue_work() -> dict:
     """One paper-preset design, with the seconds it spends in LAPACK's eigenvalue solver counted.
 
     The search checks every candidate it scores for stability on the corner models of the box, in
-    continuous time and as implemented (discrete time, the true delay), and the survivors on the whole
-    grid: eigenvalues of stacks of 12x12 to 29x29 closed loops, solved by LAPACK (``numpy.linalg.eigvals``,
-    the only eigenvalue solver the design calls for them). That time is not the bookkeeping's: no rewrite
-    of the objective's code takes it away, only a search that scores fewer candidates (another search,
-    another design). It bounds this design from below.
+    continuous time and as implemented (discrete time, the true delay), and the survivors on the rest of
+    the grid: eigenvalues of stacks of 12x12 to 29x29 closed loops, solved by LAPACK (``numpy.linalg.eigvals``,
+    the only eigenvalue solver the design calls for them). Each check stops once the candidate is known to
+    lose to the member it would replace (:class:`afm.synthesis.robustify.Objective`): what is left is the
+    checks of the candidates the search may keep and the failures that reject the others. Only a search
+    that scores fewer candidates (another search, another design) takes it away. It bounds this design
+    from below.
 
     Returns
     -------

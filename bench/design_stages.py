@@ -30,8 +30,9 @@ def main() -> None:
     for name in ("build_controller", "controller_poles", "compensator_is_stable", "stack_closed_loops",
                  "step_analysis", "check_specs"):  # fmt: skip
         setattr(rb, name, _timed(name, getattr(rb, name)))
-    rb.ImplementedLoops.radius = _timed(lambda self, ctl: f"implemented radius, {self.g} models",
-                                        rb.ImplementedLoops.radius)  # fmt: skip
+    # a stability check of a candidate, stopped early or not (Objective._screen), by its stage and loops
+    rb.Objective._screen = _timed(lambda self, key, stage, loops, *a: f"stability check: {key}, {len(loops)} loops",
+                                  rb.Objective._screen)  # fmt: skip
     # the whole of a candidate's score: what the search's scoring processes share; the rest of the design runs in one
     rb.Objective.__call__ = _timed("a candidate's score, whole (Objective)", rb.Objective.__call__)
     eigvals = np.linalg.eigvals
@@ -43,7 +44,7 @@ def main() -> None:
     finally:
         rb.np.linalg.eigvals = eigvals
     print(f"paper preset design: {total:.2f} s")
-    for key, sec in SECONDS.most_common(20):
+    for key, sec in SECONDS.most_common(25):
         print(f"{sec:8.2f} s {100 * sec / total:5.1f} % {CALLS[key]:7d} calls  {key}")
 
 

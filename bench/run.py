@@ -67,7 +67,8 @@ def main() -> None:
     )
     shapes = ", ".join(f"{k} {v['s']:.2f} s in {v['calls']} calls" for k, v in list(ev["by_shape"].items())[:3])
     say(
-        f"- what bounds the design instead: its candidates' stability checks, LAPACK's eigenvalues "
+        f"- what bounds the design instead: its candidates' stability checks (each one stopped once the candidate "
+        f"is known to lose), LAPACK's eigenvalues "
         f"{ev['eigvals_s']:.2f} s of {ev['design_s']:.2f} s in one process ({ev['eigvals_calls']} calls; {shapes}), "
         f"alone {ev['eigvals_s'] / peer_s:.1f}x one python-control analysis, {ev['eigvals_s'] / peer_s / n:.1f}x "
         f"shared by {n} processes at best: a floor for this search, which only scoring fewer candidates lowers"

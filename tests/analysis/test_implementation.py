@@ -21,6 +21,15 @@ def test_shipped_controllers_are_stable_as_implemented_on_every_model(paper_desi
         assert c.summary.n_implemented_stable == 90
 
 
+def test_a_subset_of_the_loops_is_the_same_loops_to_the_last_bit(paper_design, grid):
+    # the search checks the corners first, then only the other models, and puts their radii together
+    dt = 1.0 / paper_design.spec.implementation.sample_rate_hz
+    loops, ctl, rows = ImplementedLoops(grid, dt), controller_from_doc(paper_design.c2), [89, 0, 45, 3]
+    part = loops.subset(rows)
+    assert part.g == 4 and np.array_equal(part.matrices(ctl), loops.matrices(ctl)[rows])
+    assert np.array_equal(part.radius(ctl), loops.radius(ctl)[rows])
+
+
 def test_the_check_sees_what_the_pade_model_hides(grid):
     # the paper's own poles and observers, without the robustification: stable on its nominal model with the
     # Pade delay, unstable there as implemented with the true delay (its resonance was phase-stabilised)

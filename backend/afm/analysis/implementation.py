@@ -14,6 +14,7 @@ every eigenvalue is inside the unit circle.
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -108,8 +109,20 @@ class ImplementedLoops:
                 else:
                     self.cy_plant[i, n_p + j - 1] += w
 
+    def subset(self, rows) -> ImplementedLoops:
+        """The loops of the models ``rows`` only: the same matrices as in this set (its delay line)."""
+        part = copy.copy(self)
+        part.Phi, part.Gam, part.Cz, part.cy_plant = (a[rows] for a in (self.Phi, self.Gam, self.Cz, self.cy_plant))
+        part.g = part.Phi.shape[0]
+        return part
+
     def radius(self, ctl: Controller) -> np.ndarray:
         """Spectral radius of every implemented closed loop (< 1: stable)."""
+        return np.abs(np.linalg.eigvals(self.matrices(ctl))).max(axis=1)
+
+    def matrices(self, ctl: Controller) -> np.ndarray:
+        """The implemented closed loop of every model, ``(models, N, N)``: its state is the modes,
+        the delay line and the controller's state, advanced once per sample."""
         g, n_p, m = self.g, self.n_p, self.m_hist
         Pc, Gy, Gu = _controller_form(ctl, self.dt)
         nc = ctl.order
@@ -127,7 +140,7 @@ class ImplementedLoops:
             A[:, n_p + j, n_p + j - 1] = 1.0
         A[:, c0:, c0:] = Pc
         A[:, c0:, :] += Gy[None, :, None] * cy[:, None, :] + Gu[None, :, None] * cu[:, None, :]
-        return np.abs(np.linalg.eigvals(A)).max(axis=1)
+        return A
 
 
 def implemented_loop_radius(models: ModelSet, ctl: Controller, dt: float) -> np.ndarray:

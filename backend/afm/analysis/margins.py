@@ -50,15 +50,17 @@ def loop_frequency_response(models: ModelSet, ctl: Controller, omega: np.ndarray
     return _eval(lam[:, None, :], res[:, None, :], np.asarray(omega)[None, :])
 
 
-def _bisect(f, lo: float, hi: float, iters: int = 40) -> float:
+def _bisect_all(f, lo: np.ndarray, hi: np.ndarray, iters: int = 40) -> np.ndarray:
+    """Bisect every bracket ``[lo[k], hi[k]]`` of ``f`` (a value per bracket) at once, geometrically.
+
+    Each bracket takes the steps it would take alone: the same midpoints, the same signs.
+    """
     flo = f(lo)
     for _ in range(iters):
         mid = np.sqrt(lo * hi)
         fm = f(mid)
-        if np.sign(fm) == np.sign(flo):
-            lo, flo = mid, fm
-        else:
-            hi = mid
+        same = np.sign(fm) == np.sign(flo)
+        lo, flo, hi = np.where(same, mid, lo), np.where(same, fm, flo), np.where(same, hi, mid)
     return np.sqrt(lo * hi)
 
 
@@ -84,25 +86,30 @@ def stability_margins(
     gm = np.full(g, np.inf)
     pm = np.full(g, np.nan)
     wc = np.full(g, np.nan)
-    for m in range(g):
-        lm, rm = lam[m], res[m]
+    # every crossing of every model is refined at once: phase crossings (Im L changes sign with
+    # Re L < 0) and gain crossings (|L| crosses 1), each bracketed by two grid points
+    phase_m, phase_j = np.nonzero((np.sign(L.imag[:, :-1]) != np.sign(L.imag[:, 1:])) & (L[:, :-1].real < 0))
+    lmag = np.log(np.abs(L))
+    gain_m, gain_j = np.nonzero(np.sign(lmag[:, :-1]) != np.sign(lmag[:, 1:]))
 
-        def at(w, lm=lm, rm=rm):
-            return _eval(lm, rm, np.asarray(w))
+    def at(m: np.ndarray, w: np.ndarray) -> np.ndarray:
+        return _eval(lam[m], res[m], w)
 
-        im = L[m].imag
-        for j in np.nonzero((np.sign(im[:-1]) != np.sign(im[1:])) & (L[m, :-1].real < 0))[0]:
-            w = _bisect(lambda x: at(x).imag, omega[j], omega[j + 1])
-            v = at(w)
-            if v.real < 0:
-                d = -20 * np.log10(abs(v))
+    if phase_m.size:
+        w = _bisect_all(lambda x: at(phase_m, x).imag, omega[phase_j], omega[phase_j + 1])
+        v = at(phase_m, w)
+        for m, vk in zip(phase_m, v, strict=True):  # in frequency order: the first of equal margins stays
+            if vk.real < 0:
+                d = -20 * np.log10(abs(vk))
                 if abs(d) < abs(gm[m]):
                     gm[m] = d
-        lmag = np.log(np.abs(L[m]))
-        for j in np.nonzero(np.sign(lmag[:-1]) != np.sign(lmag[1:]))[0]:
-            w = _bisect(lambda x: np.log(abs(at(x))), omega[j], omega[j + 1])
-            p = abs((np.degrees(np.angle(at(w))) + 360.0) % 360.0 - 180.0)
-            if np.isnan(pm[m]) or p < pm[m]:
-                pm[m] = p
-                wc[m] = w
+    if gain_m.size:
+        # log |L| of each number alone: its sign decides the last steps, where |L| is 1 to the last bit, and
+        # numpy's vectorised abs and log may round otherwise than the scalar ones (measured: five of the
+        # paper design's 180 phase margins then moved in their 13th digit)
+        w = _bisect_all(lambda x: np.array([np.log(abs(v)) for v in at(gain_m, x)]), omega[gain_j], omega[gain_j + 1])
+        for m, vk, wk in zip(gain_m, at(gain_m, w), w, strict=True):
+            pk = abs((np.degrees(np.angle(vk)) + 360.0) % 360.0 - 180.0)
+            if np.isnan(pm[m]) or pk < pm[m]:
+                pm[m], wc[m] = pk, wk
     return gm, pm, wc

@@ -21,6 +21,10 @@ damping ratios of complex pairs), seeded, so a design is reproducible. Each
 candidate is scored by its worst normalised spec violation over the
 evaluation models (<= 1 meets every spec); unstable candidates are rejected
 early on the corner models of the box before the full set is analysed.
+Each trial is scored against the member of the population it would replace
+(:class:`_TargetScores`): once it is known to lose, its checks stop
+(:class:`Objective`). The search takes the same path as with every score
+computed in full, so the design is the same, to the last bit.
 """
 
 from __future__ import annotations
@@ -200,6 +204,54 @@ def corner_indices(models: ModelSet) -> list[int]:
     return sel if sel and len(set(np.round(f[sel]))) == len(set(np.round(f))) else list(range(len(models)))
 
 
+#: loops a stability stage computes at once while the candidate may still be rejected early: a few
+#: first (those that failed the stage most often), then more, then the rest
+SCREEN_BATCHES = (2, 4, 8, 16)
+
+
+@dataclass(frozen=True)
+class _Stability:
+    """A stability stage of the score: one number per closed loop, and what failing it scores."""
+
+    value: Callable[[np.ndarray], np.ndarray]  # a stack of loop matrices -> one number per loop
+    limit: float  # a loop whose number is >= limit is unstable
+    floor: float  # a candidate failing the stage scores floor + the fraction of its loops failed ...
+    excess: bool = False  # ... + min(largest number - limit, 1)
+
+    @property
+    def worst(self) -> float:
+        return self.floor + 1.0 + float(self.excess)
+
+    def least_score(self, values: np.ndarray, n: int) -> float:
+        """A lower bound of the score of a candidate with these numbers on some of its ``n`` loops
+        (-inf when none of them fails: the stage may pass)."""
+        bad = values >= self.limit
+        if not bad.any():
+            return -math.inf
+        return self.floor + bad.sum() / n + (min(float(values.max()) - self.limit, 1.0) if self.excess else 0.0)
+
+
+class _Rejected(Exception):
+    """The candidate scores above the score it had to beat: at least ``score``."""
+
+    def __init__(self, score: float):
+        self.score = score
+
+
+def _max_real(loops: np.ndarray) -> np.ndarray:
+    return np.linalg.eigvals(loops).real.max(axis=1)
+
+
+def _radius(loops: np.ndarray) -> np.ndarray:
+    return np.abs(np.linalg.eigvals(loops)).max(axis=1)
+
+
+_CORNERS = _Stability(_max_real, 0.0, 11.0)
+_IMPLEMENTED = _Stability(_radius, 1.0, 5.0, excess=True)
+_MARGIN = _Stability(_max_real, 0.0, 3.0)
+_MARGIN_IMPLEMENTED = _Stability(_radius, 1.0, 3.0)
+
+
 class Objective:
     """Score of one search vector: worst normalised spec violation (lower is better).
 
@@ -211,6 +263,13 @@ class Objective:
     (corners of the widened box) unstable.
     A small conditioning term breaks ties between equally good designs in
     favour of the better-conditioned one.
+
+    Called with ``reject_above``, the score of the member a trial would replace (differential
+    evolution keeps a trial only if it scores no more), a candidate is scored only until it is
+    known to score more. A stability stage computes the loops that failed it most often first, a
+    few at a time, and stops once the failures seen score above ``reject_above``; the lower bound
+    it then returns loses the comparison as the full score would. The search so takes the same
+    path and makes the same design, and only the candidates it may keep are checked on every loop.
     """
 
     def __init__(
@@ -231,22 +290,62 @@ class Objective:
         self.implementation_dt = implementation_dt
         self.require_stable_controller = require_stable_controller
         self.n_steps = n_steps
-        self.corners = models.subset(corner_indices(models)) if len(models) > 12 else None
-        self.implemented = []
+        corner_rows = np.array(corner_indices(models)) if len(models) > 12 else np.zeros(0, dtype=int)
+        self.corners = models.subset(corner_rows.tolist()) if corner_rows.size else None
+        #: the implemented loops of the corners, checked first, and of the models that are not corners
+        self.implemented_corners = self.implemented = None
+        self._corner_rows, self._other_rows = corner_rows, np.setdiff1d(np.arange(len(models)), corner_rows)
         if implementation_dt is not None:
-            sets = (self.corners, models) if self.corners is not None else (models,)
-            self.implemented = [ImplementedLoops(ms, implementation_dt) for ms in sets]
+            grid = ImplementedLoops(models, implementation_dt)
+            if corner_rows.size:
+                self.implemented_corners = grid.subset(corner_rows)
+            self.implemented = grid.subset(self._other_rows)
         self.margin_models = margin_models
         self.margin_implemented = (
             ImplementedLoops(margin_models, implementation_dt)
             if margin_models is not None and implementation_dt is not None
             else None
         )
+        #: per stage, how often each of its loops failed in this process: the order of early checks
+        self._fails: dict[str, np.ndarray] = {}
 
     def design(self, x):
         return build_controller(self.blocks, self.free.decode(x), self.name, self.cspec.direct_feedthrough)
 
-    def __call__(self, x) -> float:
+    def _screen(
+        self, key: str, stage: _Stability, loops: np.ndarray, reject_above: float, of: int | None = None
+    ) -> np.ndarray:
+        """``stage.value`` of every loop of the stack ``loops``; :class:`_Rejected` once its failures
+        score above ``reject_above`` (a loop's value does not depend on the others computed with it).
+        ``of``: the loops the stage's fraction of failures counts, when more than these."""
+        n = len(loops)
+        fails = self._fails.setdefault(key, np.zeros(n, dtype=int))
+        if reject_above >= stage.worst:  # no failure of this stage can be rejected: all at once
+            values = stage.value(loops)
+        else:
+            order = np.argsort(-fails, kind="stable")
+            values, start = np.empty(n), 0
+            for size in (*SCREEN_BATCHES, n):
+                rows = order[start : start + size]
+                values[rows] = stage.value(loops[rows])
+                start += rows.size
+                seen = order[:start]
+                least = stage.least_score(values[seen], of or n)
+                if least > reject_above:
+                    fails[seen] += values[seen] >= stage.limit
+                    raise _Rejected(least)
+                if start == n:
+                    break
+        fails += values >= stage.limit
+        return values
+
+    def __call__(self, x, reject_above: float = math.inf) -> float:
+        try:
+            return self._score(x, reject_above)
+        except _Rejected as rejected:
+            return rejected.score
+
+    def _score(self, x, reject_above: float) -> float:
         try:
             ctl, sol, bank = self.design(x)
         except (SpecError, np.linalg.LinAlgError, ValueError):
@@ -259,19 +358,30 @@ class Objective:
         if self.compensator_poles is not None and not compensator_is_stable(ctl, self.compensator_poles):
             return 50.0
         if self.corners is not None:
-            st = stack_closed_loops(self.corners, ctl)
-            mr = np.linalg.eigvals(st.A).real.max(axis=1)
+            mr = self._screen("corners", _CORNERS, stack_closed_loops(self.corners, ctl).A, reject_above)
             if mr.max() >= 0:
                 return 10.0 + 1.0 + float(np.mean(mr >= 0))
-        for loops in self.implemented:
-            rad = loops.radius(ctl)
+        if self.implemented is not None:
+            rad = np.empty(len(self.models))
+            if self.implemented_corners is not None:
+                corners = self._screen("implemented corners", _IMPLEMENTED, self.implemented_corners.matrices(ctl),
+                                       reject_above)  # fmt: skip
+                if (corners >= 1.0).any():
+                    return 5.0 + float(np.mean(corners >= 1.0)) + min(float(corners.max()) - 1.0, 1.0)
+                rad[self._corner_rows] = corners  # all stable: the grid's failures are among the others
+            if self._other_rows.size:
+                rad[self._other_rows] = self._screen("implemented", _IMPLEMENTED, self.implemented.matrices(ctl),
+                                                     reject_above, of=len(self.models))  # fmt: skip
             if (rad >= 1.0).any():
                 return 5.0 + float(np.mean(rad >= 1.0)) + min(float(rad.max()) - 1.0, 1.0)
         if self.margin_models is not None:
-            mr = np.linalg.eigvals(stack_closed_loops(self.margin_models, ctl).A).real.max(axis=1)
+            mr = self._screen("margin", _MARGIN, stack_closed_loops(self.margin_models, ctl).A, reject_above)
             bad = mr >= 0
             if self.margin_implemented is not None:
-                bad |= self.margin_implemented.radius(ctl) >= 1.0
+                # the score counts the models failing either check: with one failed already, all of them
+                within = math.inf if bad.any() else reject_above
+                bad |= self._screen("margin implemented", _MARGIN_IMPLEMENTED,
+                                    self.margin_implemented.matrices(ctl), within) >= 1.0  # fmt: skip
             if bad.any():
                 return 3.0 + float(np.mean(bad))
         spec = self.cspec.specs
@@ -322,22 +432,25 @@ class ControllerResult:
 #: the objective of the search this process scores candidates for, when it is a forked scoring worker
 _FORKED_OBJECTIVE: Objective | None = None
 
+#: what scores candidates: ``score(candidates, reject_above)``, a score per candidate, in order
+Scorer = Callable[[list, np.ndarray], list[float]]
 
-def _score_in_fork(x) -> float:
-    return _FORKED_OBJECTIVE(x)
+
+def _score_in_fork(x, reject_above: float) -> float:
+    return _FORKED_OBJECTIVE(x, reject_above)
 
 
 @contextlib.contextmanager
-def scoring_map(obj: Objective, workers: int) -> Iterator[Callable | int]:
-    """What scores a generation of candidates: ``workers`` forked processes, or 1 (this process).
+def scoring_map(obj: Callable[[np.ndarray, float], float], workers: int) -> Iterator[Scorer]:
+    """What scores a generation of candidates: ``workers`` forked processes, or this process.
 
     The processes are forked once per search with the objective already in their memory, and each
-    generation sends them only the candidates' vectors. scipy's own ``workers=N`` pickles the
-    objective (its models and prepared implemented loops, some 200 kB) with every chunk of every
-    generation and rebuilds it in the worker, which costs the search a good part of the second
-    core's gain (README, Benchmarks). A candidate's score is computed by the same code on the same
-    data either way, so the design does not depend on ``workers``. Where processes cannot be forked
-    (not POSIX) the search runs in this process.
+    generation sends them only the candidates' vectors and the scores they must beat. scipy's own
+    ``workers=N`` pickles the objective (its models and prepared implemented loops, some 200 kB)
+    with every chunk of every generation and rebuilds it in the worker, which costs the search a
+    good part of the second core's gain (README, Benchmarks). A candidate's score is computed by
+    the same code on the same data either way, so the design does not depend on ``workers``. Where
+    processes cannot be forked (not POSIX) the search runs in this process.
 
     The workers die with this process (a cancelled design job is terminated) and are ended when
     the search ends, however it ends. A worker that dies (the out-of-memory killer takes the
@@ -346,18 +459,18 @@ def scoring_map(obj: Objective, workers: int) -> Iterator[Callable | int]:
     """
     global _FORKED_OBJECTIVE
     if workers <= 1 or "fork" not in multiprocessing.get_all_start_methods():
-        yield 1
+        yield lambda candidates, reject_above: [obj(x, r) for x, r in zip(candidates, reject_above, strict=True)]
         return
     _FORKED_OBJECTIVE = obj  # inherited by the forked workers; nothing of it is sent to them
     pool = ProcessPoolExecutor(
         workers, mp_context=multiprocessing.get_context("fork"), initializer=die_with_parent, initargs=(os.getpid(),)
     )
 
-    def score_population(_func, candidates) -> list[float]:
-        xs = list(candidates)
+    def score_population(candidates: list, reject_above: np.ndarray) -> list[float]:
         try:
             # a few chunks per worker: candidates rejected early cost a tenth of those analysed on every model
-            return list(pool.map(_score_in_fork, xs, chunksize=max(1, len(xs) // (4 * workers))))
+            chunk = max(1, len(candidates) // (4 * workers))
+            return list(pool.map(_score_in_fork, candidates, reject_above, chunksize=chunk))
         except BrokenProcessPool as exc:
             raise SynthesisError(
                 "a process scoring the search's candidates ended abruptly (killed, e.g. by the out-of-memory "
@@ -369,6 +482,40 @@ def scoring_map(obj: Objective, workers: int) -> Iterator[Callable | int]:
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
         _FORKED_OBJECTIVE = None
+
+
+class _TargetScores:
+    """Scipy's ``workers`` map for a search: it scores each trial against the member it would replace.
+
+    With deferred updating, differential evolution scores a generation's trials together, keeps
+    trial i if it scores no more than population member i (``_accept_trial``), then swaps the best
+    member into place 0; it does the same after scoring its initial population. The search's
+    callback hands over the population's scores after every generation; after the initial
+    population, which has no callback, member 0's score bounds that of the member swapped with it.
+    A bound that is too high only rejects less early; any call this does not recognise (not a
+    whole population) is scored in full.
+    """
+
+    def __init__(self, score: Scorer):
+        self._score = score
+        self._next: np.ndarray | None = None
+        self._initial = True
+
+    def __call__(self, _func, candidates) -> list[float]:
+        xs = list(candidates)
+        bound = self._next if self._next is not None and len(self._next) == len(xs) else np.full(len(xs), np.inf)
+        self._next = None  # the callback gives the next generation's
+        out = self._score(xs, bound)
+        if self._initial:
+            self._initial = False
+            first = np.array(out, dtype=float)
+            first[first == first.min()] = first[0]  # whichever scipy swaps into place 0
+            self.targets(first)
+        return out
+
+    def targets(self, population_scores: np.ndarray) -> None:
+        """The scores of the population the next generation's trials compete with, member by member."""
+        self._next = np.array(population_scores, dtype=float)
 
 
 def _search(
@@ -389,22 +536,25 @@ def _search(
     state = {"best": np.inf, "stall": 0, "gen": 0}
     patience = 15
 
-    def callback(intermediate_result):
-        state["gen"] += 1
-        f = intermediate_result.fun
-        if f < state["best"] - 1e-4:
-            state["best"], state["stall"] = f, 0
-        else:
-            state["stall"] += 1
-        if progress:
-            progress(
-                base + span * min(state["gen"] / s.maxiter, 1.0),
-                f"{label}: generation {state['gen']}, best score {f:.3f}",
-            )
-        if f <= target or (f <= 1.0 and state["stall"] >= patience):
-            raise StopIteration
+    with scoring_map(obj, workers) as score:
+        population_map = _TargetScores(score)
 
-    with scoring_map(obj, workers) as score_population:
+        def callback(intermediate_result):
+            population_map.targets(intermediate_result.population_energies)
+            state["gen"] += 1
+            f = intermediate_result.fun
+            if f < state["best"] - 1e-4:
+                state["best"], state["stall"] = f, 0
+            else:
+                state["stall"] += 1
+            if progress:
+                progress(
+                    base + span * min(state["gen"] / s.maxiter, 1.0),
+                    f"{label}: generation {state['gen']}, best score {f:.3f}",
+                )
+            if f <= target or (f <= 1.0 and state["stall"] >= patience):
+                raise StopIteration
+
         res = scipy.optimize.differential_evolution(
             obj,
             obj.free.bounds,
@@ -417,7 +567,7 @@ def _search(
             init="latinhypercube",
             x0=np.clip(x0, *np.array(obj.free.bounds).T),
             updating="deferred",  # a generation is scored as a whole: in parallel, and the same for any workers
-            workers=score_population,
+            workers=population_map,
             callback=callback,
         )
     return res.x, int(res.nfev)

@@ -168,12 +168,12 @@ def test_the_design_does_not_depend_on_how_many_processes_score_its_candidates(t
     # two iterations: the second, robustified one scores on the corners, as implemented and on the margin models
     (tmp_path / "small.json").write_text(json.dumps(small_spec(maxiter=3, max_iterations=2)))
     docs = []
-    for workers in (1, 3):
+    for workers in (1, 2, 3):  # 2 and 3: c2 synthesised beside c1, scoring its own candidates or not
         out = tmp_path / f"workers-{workers}.json"
         r = afm("design", "--spec", "small.json", "--workers", str(workers), "--out", out.name, "--quiet", cwd=tmp_path)
         assert f"({workers} process" in r.stdout and out.exists(), r.stderr
         docs.append(out.read_bytes())
-    assert docs[0] == docs[1]
+    assert docs[0] == docs[1] == docs[2]
 
 
 def test_a_malformed_design_file_is_refused(tmp_path):

@@ -17,8 +17,9 @@ from tests.processes import alive
 
 from .conftest import scoring_workers_of, serve_in_thread, small_spec, spawned_workers, wait_job
 
-#: processes a job's worker forks to score its candidates (whatever the machine's cores)
-SCORING_WORKERS = 2
+#: processes a job's worker forks to score its candidates (whatever the machine's cores): with 3, c2 is
+#: synthesised in a process of its own (scoring its candidates itself) beside c1, which forks 2 per search
+SCORING_WORKERS = 3
 
 
 @pytest.fixture(scope="module")
@@ -97,6 +98,14 @@ def test_cancelling_a_running_job_terminates_its_worker(service, api):
     assert "job_cancelled" in kinds
 
 
+def _comm(pid: int) -> str | None:
+    """The name of the process (``ps``), or None if it has ended."""
+    try:
+        return (Path("/proc") / str(pid) / "comm").read_text().strip()
+    except OSError:
+        return None
+
+
 def _proc_value(pid: int, name: str) -> int | None:
     try:
         if name == "nice":
@@ -149,8 +158,9 @@ def test_a_scoring_worker_killed_fails_its_job_saying_so_instead_of_leaving_it_w
         # a search forks its own scoring workers: one killed as its search ends takes no scores with it, so kill
         # the next search's until one dies holding scores
         assert time.monotonic() < deadline, "the job went on running with its scoring workers killed"
-        scoring = spawned_workers(worker) - killed
-        seen |= scoring
+        forked = spawned_workers(worker)
+        seen |= forked
+        scoring = {pid for pid in forked - killed if _comm(pid) not in (None, "afm-design-c2")}  # c1's scoring
         if scoring:
             pid = min(scoring)
             os.kill(pid, signal.SIGKILL)

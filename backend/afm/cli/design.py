@@ -29,8 +29,8 @@ def register(sub) -> None:
         "--workers",
         type=int,
         metavar="N",
-        help="processes scoring the pole searches' candidates (default: the cores this process may use); "
-        "the design does not depend on it",
+        help="processes for the synthesis (default: the cores this process may use): with 2 or more, c2 is "
+        "synthesised beside c1 and they share the scoring of their candidates; the design does not depend on it",
     )
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(run=run_design_cmd)

@@ -69,7 +69,8 @@ def register(sub) -> None:
         "--design-workers",
         type=int,
         metavar="N",
-        help="processes a design job uses to score its candidates, at the job's low priority "
+        help="processes a design job uses to score its candidates (2 or more: c2 synthesised beside c1), "
+        "at the job's low priority "
         "(default: the cores the service may use but one, left to the live loop; at least 1)",
     )
     p.add_argument(

@@ -24,6 +24,7 @@ from afm.analysis.implementation import (
 from afm.analysis.margins import stability_margins
 from afm.analysis.specs import SpecCheck, check_specs
 from afm.analysis.step import StepAnalysis, step_analysis
+from afm.children import ForkedCall, can_fork, forked_call
 from afm.design.hybrid import HybridController
 from afm.errors import SpecError
 from afm.model.actuator import ActuatorFile, load_actuator, load_named_actuator, parse_actuator
@@ -324,6 +325,31 @@ def _controller_line(doc: ControllerDoc) -> str:
     return "; ".join(parts)
 
 
+class _BothProgress:
+    """The progress of c1 and c2 synthesised side by side, as one: how far each is in its span, summed."""
+
+    def __init__(self, progress: Progress | None, spans: dict[str, tuple[float, float]]):
+        self._progress, self._spans = progress, spans
+        self._done = dict.fromkeys(spans, 0.0)
+
+    def _report(self, name: str, fraction: float, message: str) -> None:
+        self._done[name] = max(self._done[name], fraction - self._spans[name][0])
+        if self._progress:
+            self._progress(self._spans["c1"][0] + sum(self._done.values()), message)
+
+    def c2(self, fraction: float, message: str) -> None:
+        self._report("c2", fraction, message)
+
+    def c1_relaying(self, c2: ForkedCall) -> Progress:
+        """c1's progress callable, which passes on c2's at every call (the pipe from c2 is emptied as it goes)."""
+
+        def c1(fraction: float, message: str) -> None:
+            c2.relay()
+            self._report("c1", fraction, message)
+
+        return c1
+
+
 def run_design(spec: DesignSpec, *, workers: int = 1, progress: Progress | None = None) -> HybridController:
     """Synthesise and analyse the complete hybrid controller described by ``spec``.
 
@@ -333,7 +359,8 @@ def run_design(spec: DesignSpec, *, workers: int = 1, progress: Progress | None 
         e.g. :func:`afm.design.spec.load_preset` ``("paper")``.
     workers : int
         Processes scoring the pole searches' candidates, forked from this one
-        (:func:`afm.synthesis.robustify.scoring_map`); the result does not depend on it.
+        (:func:`afm.synthesis.robustify.scoring_map`); with two or more, c2 is synthesised
+        in a forked process beside c1 and they share them. The result does not depend on it.
     progress : callable(fraction, message), optional
 
     Returns
@@ -352,15 +379,14 @@ def run_design(spec: DesignSpec, *, workers: int = 1, progress: Progress | None 
 
     impl = spec.implementation
     impl_dt = 1.0 / impl.sample_rate_hz if impl.check_true_delay else None
-    docs: dict[str, ControllerDoc] = {}
-    ctls: dict[str, Controller] = {}
     spans = {"c1": (0.0, 0.3), "c2": (0.3, 0.85)}
     nominals = {}
     for name in ("c1", "c2"):
-        cspec = getattr(spec, name)
-        nom = resolve_model(params, cspec.nominal)
-        nom = dataclasses.replace(nom, index=index_of(nom))
-        nominals[name] = nom
+        nom = resolve_model(params, getattr(spec, name).nominal)
+        nominals[name] = dataclasses.replace(nom, index=index_of(nom))
+
+    def synthesis(name: str, scoring: int, report: Progress | None) -> tuple[ControllerDoc, Controller]:
+        cspec, nom = getattr(spec, name), nominals[name]
         res = synthesize_controller(
             name,
             cspec,
@@ -368,16 +394,32 @@ def run_design(spec: DesignSpec, *, workers: int = 1, progress: Progress | None 
             nom,
             nom.index,
             analysis_steps=spec.analysis_steps,
-            workers=workers,
-            progress=progress,
+            workers=scoring,
+            progress=report,
             progress_span=spans[name],
             resolve=lambda ref: resolve_model(params, ref),
             compensator_poles=spec.compensators.poles,
             implementation_dt=impl_dt,
             margin_models=margin_models(params, cspec),
         )
-        docs[name], _ = esa_controller_doc(res, grid, nom, cspec.specs, spec.analysis_steps, impl_dt)
-        ctls[name] = res.controller
+        doc, _ = esa_controller_doc(res, grid, nom, cspec.specs, spec.analysis_steps, impl_dt)
+        return doc, res.controller
+
+    docs: dict[str, ControllerDoc] = {}
+    ctls: dict[str, Controller] = {}
+    if workers >= 2 and can_fork():
+        # c1 and c2 are independent until the compensators: c2 is synthesised in a forked process beside
+        # this one, the scoring processes shared between them. A search's generation waits for its slowest
+        # candidate; two searches side by side fill each other's waits (README, Benchmarks)
+        both = _BothProgress(progress, spans)
+        with forked_call(
+            lambda report: synthesis("c2", workers // 2, report), both.c2, "synthesising c2", "afm-design-c2"
+        ) as c2:
+            docs["c1"], ctls["c1"] = synthesis("c1", workers - workers // 2, both.c1_relaying(c2))
+            docs["c2"], ctls["c2"] = c2.result()
+    else:
+        for name in ("c1", "c2"):
+            docs[name], ctls[name] = synthesis(name, workers, progress)
     if progress:
         progress(0.86, "compensators Cp1, Cp2")
     cp1 = design_compensator(ctls["c2"], spec.compensators.poles, name="Cp1", drives="c2")

@@ -7,7 +7,8 @@ sockets or database connections), started at a lower scheduling priority
 so that on a 2-core machine the loop still wins the CPU. One job runs at a
 time; the others wait in order. The worker forks the processes that score
 its searches' candidates (``Settings.design_workers``: a core is left to
-the loop), which inherit its priority and die with it. The worker reports
+the loop; with two or more, c2 is synthesised in one of them beside c1),
+which inherit its priority and die with it. The worker reports
 over a pipe: progress messages, then the design document or an error. A
 fresh process per job also makes cancelling simple: the process is
 terminated.

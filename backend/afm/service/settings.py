@@ -126,10 +126,11 @@ class Settings:
         in the store, 230 MB of CSV).
     job_time_limit_s : float
         Wall time a design job may run; then it is stopped and failed
-        saying so (the paper preset takes about 9 s on 2 cores).
+        saying so (the paper preset takes about 7 s in one process).
     design_workers : int
         Processes scoring a design job's candidates, at the job's low
-        priority; the design does not depend on their number. Default: the
+        priority (with 2 or more, c2 is synthesised in one of them beside
+        c1); the design does not depend on their number. Default: the
         cores the service may use but one, which is left to the live loop
         and the service (at least 1: on 2 cores, 1).
     max_jobs_per_client : int

@@ -75,7 +75,7 @@ class ForkedCall:
     def _take(self) -> None:
         try:
             msg = self._conn.recv()
-        except EOFError:  # the child died before it said how it ended
+        except (EOFError, OSError):  # the child died before it said how it ended, or while it said it
             self._outcome = ("error", self._died())
             return
         if msg[0] == "progress":

@@ -68,7 +68,7 @@ def synthesise(spec: str | DesignSpec = "paper", *, workers: int = 1) -> HybridC
         baseline as objects; ``.to_document()`` is the design document that
         ``afm.design.save_design(doc, path)`` writes.
         ``HybridController.from_document(afm.design.load_design())`` gives
-        the shipped result of the paper preset without the ~25 s of synthesis.
+        the shipped result of the paper preset without the seconds of synthesis.
 
     Raises
     ------
@@ -77,7 +77,7 @@ def synthesise(spec: str | DesignSpec = "paper", *, workers: int = 1) -> HybridC
 
     Examples
     --------
-    The paper preset (about 25 s on two cores), saved where ``afm serve`` or
+    The paper preset (7-8 s in one process, about 4 s with ``workers=2`` on two cores), saved where ``afm serve`` or
     ``afm design --out`` would read it::
 
         hybrid = afm.synthesise("paper")

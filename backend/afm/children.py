@@ -60,6 +60,12 @@ def start_child(args: list[str], **popen) -> subprocess.Popen:
 Progress = Callable[[float, str], None]
 
 
+def ended_abruptly(who: str) -> SynthesisError:
+    """The error of a design whose process ``who`` died without its result (SIGKILL: the out-of-memory
+    killer takes the largest of a design job's processes first)."""
+    return SynthesisError(f"{who} ended abruptly (killed, e.g. by the out-of-memory killer); the design was stopped")
+
+
 def can_fork() -> bool:
     """Whether this platform forks processes (POSIX): a forked child inherits the parent's memory."""
     return "fork" in multiprocessing.get_all_start_methods()
@@ -85,10 +91,7 @@ class ForkedCall:
             self._outcome = msg
 
     def _died(self) -> SynthesisError:
-        return SynthesisError(
-            f"the process {self._what} ended abruptly (killed, e.g. by the out-of-memory killer); "
-            "the design was stopped"
-        )
+        return ended_abruptly(f"the process {self._what}")
 
     def relay(self) -> None:
         """Pass on the progress the child has reported so far (call it often: the child waits on a full pipe)."""

@@ -10,7 +10,6 @@ the :class:`DesignDocument` (SI units, JSON-ready).
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
 
 import numpy as np
 
@@ -24,7 +23,7 @@ from afm.analysis.implementation import (
 from afm.analysis.margins import stability_margins
 from afm.analysis.specs import SpecCheck, check_specs
 from afm.analysis.step import StepAnalysis, step_analysis
-from afm.children import ForkedCall, can_fork, forked_call
+from afm.children import ForkedCall, Progress, can_fork, forked_call
 from afm.design.hybrid import HybridController
 from afm.errors import SpecError
 from afm.model.actuator import ActuatorFile, load_actuator, load_named_actuator, parse_actuator
@@ -53,8 +52,6 @@ from afm_shared.schemas import (
     ModelRef,
     PerformanceSpec,
 )
-
-Progress = Callable[[float, str], None]
 
 
 def _pairs(values) -> list[tuple[float, float]]:

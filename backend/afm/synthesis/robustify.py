@@ -45,8 +45,8 @@ from afm.analysis.closed_loop import stack_closed_loops
 from afm.analysis.implementation import ImplementedLoops, implemented_loop_radius
 from afm.analysis.specs import check_specs, worst_model
 from afm.analysis.step import StepAnalysis, step_analysis
-from afm.children import die_with_parent
-from afm.errors import SpecError, SynthesisError
+from afm.children import Progress, can_fork, die_with_parent, ended_abruptly
+from afm.errors import SpecError
 from afm.model.controller import Controller
 from afm.model.plant import ModelSet, PlantModel
 from afm.synthesis.compensator import design_compensator
@@ -60,8 +60,6 @@ from afm.synthesis.esa import (
     solve_gains,
 )
 from afm_shared.schemas import ComplexPole, ConstraintBlock, ControllerSpec, ModelRef, PoleSearch, slot_size
-
-Progress = Callable[[float, str], None]
 
 #: search steps of the step analysis during the search (the final analysis uses the spec's)
 SEARCH_STEPS = 1500
@@ -458,7 +456,7 @@ def scoring_map(obj: Callable[[np.ndarray, float], float], workers: int) -> Iter
     leaving it waiting for the scores that worker had.
     """
     global _FORKED_OBJECTIVE
-    if workers <= 1 or "fork" not in multiprocessing.get_all_start_methods():
+    if workers <= 1 or not can_fork():
         yield lambda candidates, reject_above: [obj(x, r) for x, r in zip(candidates, reject_above, strict=True)]
         return
     _FORKED_OBJECTIVE = obj  # inherited by the forked workers; nothing of it is sent to them
@@ -472,10 +470,7 @@ def scoring_map(obj: Callable[[np.ndarray, float], float], workers: int) -> Iter
             chunk = max(1, len(candidates) // (4 * workers))
             return list(pool.map(_score_in_fork, candidates, reject_above, chunksize=chunk))
         except BrokenProcessPool as exc:
-            raise SynthesisError(
-                "a process scoring the search's candidates ended abruptly (killed, e.g. by the out-of-memory "
-                "killer); the design was stopped"
-            ) from exc
+            raise ended_abruptly("a process scoring the search's candidates") from exc
 
     try:
         yield score_population

@@ -165,14 +165,16 @@ def test_a_spec_on_another_actuator_is_named_after_it(tmp_path):
 
 
 def test_the_design_does_not_depend_on_how_many_processes_score_its_candidates(tmp_path):
-    # two iterations: the second, robustified one scores on the corners, as implemented and on the margin models
-    (tmp_path / "small.json").write_text(json.dumps(small_spec(maxiter=3, max_iterations=2)))
+    # two iterations: the second, robustified one scores on the corners, as implemented and on the margin models;
+    # the H-infinity baseline, made after both syntheses in one process and beside c2's with more
+    (tmp_path / "small.json").write_text(json.dumps(small_spec(maxiter=3, max_iterations=2, hinf=True)))
     docs = []
     for workers in (1, 2, 3):  # 2 and 3: c2 synthesised beside c1, scoring its own candidates or not
         out = tmp_path / f"workers-{workers}.json"
         r = afm("design", "--spec", "small.json", "--workers", str(workers), "--out", out.name, "--quiet", cwd=tmp_path)
         assert f"({workers} process" in r.stdout and out.exists(), r.stderr
         docs.append(out.read_bytes())
+    assert json.loads(docs[0])["hinf"]["order"] > 0
     assert docs[0] == docs[1] == docs[2]
 
 

@@ -203,9 +203,11 @@ def wait_job(client: httpx.Client, job_id: str, timeout_s: float = 120, until=TE
         time.sleep(0.05)
 
 
-def small_spec(name: str = "small", maxiter: int = 1, popsize: int = 4, max_iterations: int = 1) -> dict:
-    """The paper spec with a small search budget (no H-infinity baseline): with the defaults a complete
-    design job in about a second of synthesis."""
+def small_spec(
+    name: str = "small", maxiter: int = 1, popsize: int = 4, max_iterations: int = 1, hinf: bool = False
+) -> dict:
+    """The paper spec with a small search budget (the H-infinity baseline only if ``hinf``): with the defaults a
+    complete design job in about a second of synthesis."""
     paper = load_preset("paper")
     budget = {"maxiter": maxiter, "popsize": popsize}
 
@@ -217,7 +219,7 @@ def small_spec(name: str = "small", maxiter: int = 1, popsize: int = 4, max_iter
             "name": name,
             "c1": reduced(paper.c1),
             "c2": reduced(paper.c2),
-            "hinf": paper.hinf.model_copy(update={"enabled": False}),
+            "hinf": paper.hinf.model_copy(update={"enabled": hinf}),
             "analysis_steps": 400,
         }
     ).model_dump(mode="json")

@@ -44,10 +44,29 @@ def _eval(lam: np.ndarray, res: np.ndarray, omega: np.ndarray) -> np.ndarray:
     return np.sum(res / (1j * omega[..., None] - lam), axis=-1)
 
 
+#: frequencies evaluated at once on a grid: the temporaries of every model's modes at 3000 frequencies
+#: take some 50 MB each, memory the allocator gives back and takes anew from the system at every call;
+#: on the development VM a page it takes anew costs several microseconds, and a design's analyses paid
+#: 0.1-0.2 s each for it (at once or in blocks, each L(j omega) is computed alone: the same numbers)
+_BLOCK_FREQUENCIES = 64
+
+
+def _response(lam: np.ndarray, res: np.ndarray, omega: np.ndarray) -> np.ndarray:
+    """``L(j omega)`` of every model (``lam``, ``res``: its modes and residues) on the grid ``omega``."""
+    out = np.empty((lam.shape[0], omega.size), dtype=complex)
+    for start in range(0, omega.size, _BLOCK_FREQUENCIES):
+        block = omega[start : start + _BLOCK_FREQUENCIES]
+        out[:, start : start + block.size] = _eval(lam[:, None, :], res[:, None, :], block[None, :])
+    return out
+
+
 def loop_frequency_response(models: ModelSet, ctl: Controller, omega: np.ndarray) -> np.ndarray:
     """``L(j omega)`` for every model, shape (g, len(omega))."""
+    omega = np.asarray(omega, dtype=float)
+    if omega.ndim != 1:
+        raise ValueError(f"omega must be a 1-D array of frequencies (rad/s), got shape {omega.shape}")
     lam, res = _loop_residues(models, ctl)
-    return _eval(lam[:, None, :], res[:, None, :], np.asarray(omega)[None, :])
+    return _response(lam, res, omega)
 
 
 def _bisect_all(f, lo: np.ndarray, hi: np.ndarray, iters: int = 40) -> np.ndarray:
@@ -81,7 +100,7 @@ def stability_margins(
     if omega is None:
         omega = np.logspace(-1, 6.5, 3000)
     lam, res = _loop_residues(models, ctl)
-    L = _eval(lam[:, None, :], res[:, None, :], omega[None, :])
+    L = _response(lam, res, omega)
     g = L.shape[0]
     gm = np.full(g, np.inf)
     pm = np.full(g, np.nan)

@@ -322,6 +322,35 @@ def _controller_line(doc: ControllerDoc) -> str:
     return "; ".join(parts)
 
 
+def hinf_baseline(
+    spec: DesignSpec, nominal: PlantModel, grid: ModelSet, implementation_dt: float | None
+) -> tuple[ControllerDoc | None, Controller | None, str]:
+    """The H-infinity baseline on c2's nominal model, analysed against c2's specs on every model.
+
+    Returns its document, its controller and its summary line (both None and "disabled" when the
+    spec disables it).
+    """
+    if not spec.hinf.enabled:
+        return None, None, "H-infinity baseline: disabled"
+    hctl, gamma = hinf_controller(nominal, spec.hinf)
+    an, chk, margins = analyse(grid, hctl, spec.c2.specs, spec.analysis_steps, implementation_dt)
+    report = (
+        f"hinf: order {hctl.order} (gamma {gamma:.3g}) against the c2 specs: {chk.n_pass}/{len(grid)} meet "
+        f"them, {an.n_stable}/{len(grid)} stable"
+    )
+    doc = ControllerDoc(
+        name="hinf",
+        kind="hinf",
+        **_matrices(hctl),
+        nominal=model_doc(nominal, nominal.index),
+        meets_specs=chk.n_pass == len(grid),
+        report=report,
+        analysis=_metrics_docs(an, chk, margins),
+        summary=_summary_doc(an, chk, margins),
+    )
+    return doc, hctl, _controller_line(doc) + f" (gamma {gamma:.3g}; static error allowed by the weights)"
+
+
 class _BothProgress:
     """The progress of c1 and c2 synthesised side by side, as one: how far each is in its span, summed."""
 
@@ -357,7 +386,9 @@ def run_design(spec: DesignSpec, *, workers: int = 1, progress: Progress | None 
     workers : int
         Processes scoring the pole searches' candidates, forked from this one
         (:func:`afm.synthesis.robustify.scoring_map`); with two or more, c2 is synthesised
-        in a forked process beside c1 and they share them. The result does not depend on it.
+        in a forked process beside c1 and they share them, and this process makes the
+        H-infinity baseline once c1 is done, while c2's may still search. The result does not
+        depend on it.
     progress : callable(fraction, message), optional
 
     Returns
@@ -404,6 +435,7 @@ def run_design(spec: DesignSpec, *, workers: int = 1, progress: Progress | None 
 
     docs: dict[str, ControllerDoc] = {}
     ctls: dict[str, Controller] = {}
+    hinf: tuple[ControllerDoc | None, Controller | None, str] | None = None
     if workers >= 2 and can_fork():
         # c1 and c2 are independent until the compensators: c2 is synthesised in a forked process beside
         # this one, the scoring processes shared between them. A search's generation waits for its slowest
@@ -412,7 +444,12 @@ def run_design(spec: DesignSpec, *, workers: int = 1, progress: Progress | None 
         with forked_call(
             lambda report: synthesis("c2", workers // 2, report), both.c2, "synthesising c2", "afm-design-c2"
         ) as c2:
-            docs["c1"], ctls["c1"] = synthesis("c1", workers - workers // 2, both.c1_relaying(c2))
+            c1_progress = both.c1_relaying(c2)
+            docs["c1"], ctls["c1"] = synthesis("c1", workers - workers // 2, c1_progress)
+            # the baseline needs neither controller: this process makes it while c2's may still be searching
+            if spec.hinf.enabled:
+                c1_progress(spans["c1"][1], "H-infinity baseline, beside the synthesis of c2")
+            hinf = hinf_baseline(spec, nominals["c2"], grid, impl_dt)
             docs["c2"], ctls["c2"] = c2.result()
     else:
         for name in ("c1", "c2"):
@@ -432,29 +469,11 @@ def run_design(spec: DesignSpec, *, workers: int = 1, progress: Progress | None 
         response_time_min_s=fp.response_time_min_s,
         phase_margin_deg=fp.phase_margin_deg,
     )
-    hinf_doc, hctl = None, None
-    hinf_line = "H-infinity baseline: disabled"
-    if spec.hinf.enabled:
-        if progress:
+    if hinf is None:
+        if progress and spec.hinf.enabled:
             progress(0.9, "H-infinity baseline")
-        hctl, gamma = hinf_controller(nominals["c2"], spec.hinf)
-        an, chk, margins = analyse(grid, hctl, spec.c2.specs, spec.analysis_steps, impl_dt)
-        summary = _summary_doc(an, chk, margins)
-        report = (
-            f"hinf: order {hctl.order} (gamma {gamma:.3g}) against the c2 specs: {chk.n_pass}/{len(grid)} meet "
-            f"them, {an.n_stable}/{len(grid)} stable"
-        )
-        hinf_doc = ControllerDoc(
-            name="hinf",
-            kind="hinf",
-            **_matrices(hctl),
-            nominal=model_doc(nominals["c2"], nominals["c2"].index),
-            meets_specs=chk.n_pass == len(grid),
-            report=report,
-            analysis=_metrics_docs(an, chk, margins),
-            summary=summary,
-        )
-        hinf_line = _controller_line(hinf_doc) + f" (gamma {gamma:.3g}; static error allowed by the weights)"
+        hinf = hinf_baseline(spec, nominals["c2"], grid, impl_dt)
+    hinf_doc, hctl, hinf_line = hinf
     summary = [
         f"design {spec.name!r} on {len(grid)} models of {params.name}",
         _controller_line(docs["c1"]),

@@ -9,6 +9,7 @@ scores exactly its full score, and the design is the one made with every candida
 
 from __future__ import annotations
 
+import collections
 import math
 
 import numpy as np
@@ -22,25 +23,33 @@ from afm.synthesis.robustify import Objective
 
 @pytest.fixture(scope="module")
 def paper_search():
-    """The paper preset designed in this process: its document, and every score of its searches
-    with the score it had to beat and the candidate's full score (every model)."""
+    """The paper preset designed in this process: its document, every score of its searches with the
+    score it had to beat and the candidate's full score (every model), and how many models each step
+    analysis of a candidate took (a count per number of models)."""
     calls = []
-    score = Objective.__call__
+    score, analysis = Objective.__call__, robustify.step_analysis
+    analysed: collections.Counter = collections.Counter()
 
     def recording(self, x, reject_above=math.inf):
         got = score(self, x, reject_above)
         calls.append((reject_above, got, score(self, x)))
         return got
 
+    def counted(*args, **kwargs):
+        an = analysis(*args, **kwargs)
+        analysed[an.n_models] += 1
+        return an
+
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(Objective, "__call__", recording)
+        mp.setattr(robustify, "step_analysis", counted)
         doc = run_design(load_preset("paper"), workers=1).to_document()
-    return dumps_design(doc), calls
+    return dumps_design(doc), calls, analysed
 
 
 @pytest.mark.slow
 def test_a_candidate_cut_short_loses_as_its_full_score_would_and_any_other_scores_in_full(paper_search):
-    _, calls = paper_search
+    _, calls, _ = paper_search
     bounded = [c for c in calls if np.isfinite(c[0])]
     assert len(bounded) > 0.8 * len(calls)  # every generation's trials are scored against their targets
     cut_short = 0
@@ -52,6 +61,15 @@ def test_a_candidate_cut_short_loses_as_its_full_score_would_and_any_other_score
             cut_short += got < full
     # a good part of the search is cut short (1618 of its 6208 scores on the development machine)
     assert cut_short > 1000
+
+
+@pytest.mark.slow
+def test_a_candidate_whose_first_models_step_worse_than_its_target_is_not_analysed_on_the_others(paper_search):
+    _, _, analysed = paper_search
+    first, n = robustify.STEP_SCREEN, 90
+    # every step analysis on the first models of the grid ended there or went on to the others; those that
+    # ended there rejected their candidate (25 of 86 on the development machine), and the design is the same
+    assert analysed[first] > 0 and analysed[n - first] < analysed[first]
 
 
 @pytest.mark.slow

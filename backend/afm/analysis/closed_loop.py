@@ -29,6 +29,10 @@ class ClosedLoopStack:
     def n_models(self) -> int:
         return self.A.shape[0]
 
+    def subset(self, rows) -> ClosedLoopStack:
+        """The closed loops of the models ``rows`` (indices or a mask), in that order."""
+        return ClosedLoopStack(self.A[rows], self.B[rows], self.Cy[rows], self.Cu[rows], self.Du[rows])
+
 
 def stack_closed_loops(models: ModelSet, ctl: Controller) -> ClosedLoopStack:
     """``A_cl = [[A + B Dcy C, B Cc], [Bcy C, Ac]]`` for every model (the product's one builder,

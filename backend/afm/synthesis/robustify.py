@@ -205,6 +205,9 @@ def corner_indices(models: ModelSet) -> list[int]:
 #: loops a stability stage computes at once while the candidate may still be rejected early: a few
 #: first (those that failed the stage most often), then more, then the rest
 SCREEN_BATCHES = (2, 4, 8, 16)
+#: models whose steps a candidate that may be rejected is analysed on first (those that were the worst most
+#: often), before the others: a step analysis costs about as much to call as for eight models
+STEP_SCREEN = 8
 
 
 @dataclass(frozen=True)
@@ -265,8 +268,9 @@ class Objective:
     Called with ``reject_above``, the score of the member a trial would replace (differential
     evolution keeps a trial only if it scores no more), a candidate is scored only until it is
     known to score more. A stability stage computes the loops that failed it most often first, a
-    few at a time, and stops once the failures seen score above ``reject_above``; the lower bound
-    it then returns loses the comparison as the full score would. The search so takes the same
+    few at a time, and stops once the failures seen score above ``reject_above``; the step analysis
+    first takes the models that were the worst most often. The lower bound returned then loses the
+    comparison as the full score would. The search so takes the same
     path and makes the same design, and only the candidates it may keep are checked on every loop.
     """
 
@@ -304,7 +308,8 @@ class Objective:
             if margin_models is not None and implementation_dt is not None
             else None
         )
-        #: per stage, how often each of its loops failed in this process: the order of early checks
+        #: per stage, how often each of its loops failed in this process (for the steps: which model was the
+        #: worst): the order of early checks
         self._fails: dict[str, np.ndarray] = {}
 
     def design(self, x):
@@ -382,19 +387,51 @@ class Objective:
                                     self.margin_implemented.matrices(ctl), within) >= 1.0  # fmt: skip
             if bad.any():
                 return 3.0 + float(np.mean(bad))
+        return self._step_score(ctl, 0.005 * math.log10(max(sol.cond_scaled, 1.0)), reject_above)
+
+    def _step_score(self, ctl: Controller, cond_term: float, reject_above: float) -> float:
+        """The score of the steps on every model: 10 + the fraction of loops unstable, else the specs' worst
+        ratio + ``cond_term``. The :data:`STEP_SCREEN` models that were the worst most often are analysed
+        first, and :class:`_Rejected` ends it if they score above ``reject_above`` already (a model's step
+        metrics do not depend on the others analysed with it)."""
         spec = self.cspec.specs
-        an = step_analysis(
-            self.models,
-            ctl,
-            horizon_s=HORIZON_FACTOR * spec.settling_time_max_s,
-            n_steps=self.n_steps,
-            step_m=spec.step_m,
-            band=spec.settling_band,
-        )
-        if not an.stable.all():
-            return 10.0 + float(np.mean(~an.stable))
-        score = check_specs(an, spec).score
-        return float(score.max()) + 0.005 * math.log10(max(sol.cond_scaled, 1.0))
+        stack = stack_closed_loops(self.models, ctl)
+        n = stack.n_models
+        worst = self._fails.setdefault("steps", np.zeros(n, dtype=int))
+
+        def analyse(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            an = step_analysis(
+                None,
+                None,
+                horizon_s=HORIZON_FACTOR * spec.settling_time_max_s,
+                n_steps=self.n_steps,
+                step_m=spec.step_m,
+                band=spec.settling_band,
+                stack=stack if rows.size == n else stack.subset(rows),
+            )
+            return an.stable, check_specs(an, spec).score
+
+        stable, score = np.empty(n, dtype=bool), np.empty(n)
+        if reject_above < math.inf and n > STEP_SCREEN:
+            order = np.argsort(-worst, kind="stable")
+            first, rest = order[:STEP_SCREEN], order[STEP_SCREEN:]
+            stable[first], score[first] = analyse(first)
+            if not stable[first].all():
+                least, culprits = 10.0 + float(np.sum(~stable[first])) / n, first[~stable[first]]
+            else:  # all stable so far: one not analysed yet may be unstable, which scores 10 + 1/n at least
+                culprits = first[[score[first].argmax()]]
+                least = min(float(score[culprits[0]]) + cond_term, 10.0 + 1.0 / n)
+            if least > reject_above:
+                worst[culprits] += 1
+                raise _Rejected(least)
+            stable[rest], score[rest] = analyse(rest)
+        else:
+            stable[:], score[:] = analyse(np.arange(n))
+        if not stable.all():
+            worst[~stable] += 1
+            return 10.0 + float(np.mean(~stable))
+        worst[score.argmax()] += 1
+        return float(score.max()) + cond_term
 
 
 @dataclass

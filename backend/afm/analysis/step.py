@@ -144,9 +144,13 @@ def _modal_data(stack: ClosedLoopStack):
     return lam, cy * b / lam, cu * b / lam
 
 
-def _modal_ok(stack: ClosedLoopStack, lam, ry) -> np.ndarray:
-    """Check the modal form against the exact DC gain and initial slope."""
-    dc = -np.einsum("gi,gi->g", stack.Cy, np.linalg.solve(stack.A, stack.B[:, :, None])[:, :, 0])
+def _dc_gain(stack: ClosedLoopStack) -> np.ndarray:
+    """The exact DC gain from r to y of every (stable) closed loop: ``-Cy A^-1 B``."""
+    return -np.einsum("gi,gi->g", stack.Cy, np.linalg.solve(stack.A, stack.B[:, :, None])[:, :, 0])
+
+
+def _modal_ok(stack: ClosedLoopStack, lam, ry, dc: np.ndarray) -> np.ndarray:
+    """Check the modal form against the exact DC gain ``dc`` and initial slope."""
     dc_modal = -ry.sum(axis=1).real
     slope = np.einsum("gi,gi->g", stack.Cy, stack.B)  # y'(0) = Cy B
     slope_modal = (ry * lam).sum(axis=1).real
@@ -216,16 +220,18 @@ def step_analysis(
     idx = np.nonzero(stable)[0]
     if idx.size:
         dt = horizon_s / n_steps
-        ymax, last, _, umax = _modal_metrics(lam[idx], ry[idx], ru[idx], stack.Du[idx], dt, n_steps, band)
-        ok = _modal_ok(
-            ClosedLoopStack(*(x[idx] for x in (stack.A, stack.B, stack.Cy, stack.Cu, stack.Du))), lam[idx], ry[idx]
+        # the stable loops (all of them, as a search's candidates mostly are: no copies then)
+        part, lam_s, ry_s, ru_s = (
+            (stack, lam, ry, ru) if idx.size == g else (stack.subset(idx), lam[idx], ry[idx], ru[idx])
         )
+        ymax, last, _, umax = _modal_metrics(lam_s, ry_s, ru_s, part.Du, dt, n_steps, band)
+        dc = _dc_gain(part)
+        ok = _modal_ok(part, lam_s, ry_s, dc)
         for j in np.nonzero(~ok)[0]:  # rare: ill-conditioned eigenvectors
             m = idx[j]
             ymax[j], last[j], _, umax[j], _, _ = _expm_metrics(
                 stack.A[m], stack.B[m], stack.Cy[m], stack.Cu[m], stack.Du[m], dt, n_steps, band
             )
-        dc = -np.einsum("gi,gi->g", stack.Cy[idx], np.linalg.solve(stack.A[idx], stack.B[idx][:, :, None])[:, :, 0])
         os_[idx] = np.maximum(0.0, ymax - 1.0) * 100.0
         ts[idx] = np.where(last >= n_steps, np.inf, (last + 1) * dt)
         ess[idx] = np.abs(1.0 - dc)

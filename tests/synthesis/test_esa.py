@@ -11,6 +11,7 @@ from afm.synthesis.esa import (
     constraint_vector,
     constraint_vectors,
     esa_controller,
+    esa_design,
     modal_observer,
     solve_gains,
 )
@@ -115,3 +116,27 @@ def test_repeated_observer_poles_are_refused(nominal):
 def test_more_constraints_than_gains_are_refused(grid):
     with pytest.raises(SpecError, match="independent assignment constraints but only"):
         esa_controller([Assignment(grid[64], (-20.0, -300.0, -220.0, -5000.0))], [modal_observer(grid[64], [-700.0])])
+
+
+def test_a_controller_designed_from_its_observers_poles_is_the_one_made_from_their_blocks(grid):
+    # every shifted system of both models solved in one stack: the same numbers as model by model
+    nom, worst = grid[64], grid[89]
+    assignments = [Assignment(nom, (-20.0, complex(-300.0, 200.0), -5000.0)), Assignment(worst, (-30.0, -520.0))]
+    observers = [(nom, [-200.0, complex(-3000.0, 4000.0)]), (worst, [-100.0, -250.0])]
+    ctl, sol, bank = esa_design(assignments, observers, "c", direct_feedthrough=False)
+    ref, ref_sol, ref_bank = esa_controller(assignments, [modal_observer(m, p) for m, p in observers], "c", False)
+    for name in ("Ac", "Bcy", "Bcr", "Cc", "Dcy", "Dcr"):
+        assert getattr(ctl, name).tobytes() == getattr(ref, name).tobytes(), name
+    assert sol.K.tobytes() == ref_sol.K.tobytes()
+    assert (sol.cond_scaled, sol.residual, sol.rank) == (ref_sol.cond_scaled, ref_sol.residual, ref_sol.rank)
+    assert bank.poles() == ref_bank.poles() and _has_pole(worst, ctl, -520.0)
+
+
+def test_a_design_from_poles_refuses_what_the_step_by_step_design_refuses(nominal):
+    pade_pole = -2 / nominal.delay_s
+    with pytest.raises(SpecError, match=r"assigned pole \(-8000\+0j\) equals a plant pole"):
+        esa_design([Assignment(nominal, (-20.0, pade_pole))], [(nominal, [-700.0])])
+    with pytest.raises(SpecError, match="equals a plant pole of"):
+        esa_design([Assignment(nominal, (-20.0, -300.0))], [(nominal, [pade_pole])])
+    with pytest.raises(SpecError, match="equals an observer pole"):
+        esa_design([Assignment(nominal, (-20.0, -700.0, -300.0))], [(nominal, [-700.0])])

@@ -27,6 +27,7 @@ _EXPORTS = {
     "Assignment": "esa",
     "ObserverBlock": "esa",
     "esa_controller": "esa",
+    "esa_design": "esa",
     "modal_observer": "esa",
     "solve_gains": "esa",
     "hinf_controller": "hinf",

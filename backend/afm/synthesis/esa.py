@@ -27,6 +27,8 @@ from afm.model.plant import PlantModel
 # Two poles closer than this (relative) are "equal": the inverse (pi I - A)^-1
 # or (lambda I - Lo)^-1 would be numerically singular.
 _POLE_TOL = 1e-6
+#: two constraint columns whose |cos angle| exceeds 1 - this are quasi-similar (:func:`solve_gains`)
+SIMILARITY_TOL = 1e-9
 
 
 def _as_pole(p: complex) -> complex:
@@ -76,6 +78,24 @@ def _solve_shifted(shifts: np.ndarray, M: np.ndarray, b: np.ndarray) -> np.ndarr
     return np.linalg.solve(stack, rhs)[..., 0]
 
 
+def _solve_shifted_groups(groups: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> list[np.ndarray]:
+    """:func:`_solve_shifted` of each ``(shifts, M, b)`` (every ``M`` n x n), all of them in one stacked call.
+
+    The same numbers as a call per group, without numpy's per-call overhead: a candidate of a design's
+    search solves the rows of its observers and the admissible vectors of its assignments at once.
+    """
+    n = groups[0][1].shape[0]
+    stack = np.concatenate([shifts[:, None, None] * np.eye(n) - M for shifts, M, _ in groups])
+    rhs = np.empty((stack.shape[0], n, 1), dtype=complex)
+    bounds, start = [], 0
+    for shifts, _, b in groups:
+        rhs[start : start + shifts.size, :, 0] = b
+        bounds.append((start, start + shifts.size))
+        start += shifts.size
+    x = np.linalg.solve(stack, rhs)[..., 0]
+    return [x[a:b] for a, b in bounds]
+
+
 @dataclass(frozen=True)
 class ObserverBlock:
     """Modal observers designed on one model (paper eqs. 6-8, 17).
@@ -121,6 +141,17 @@ def modal_observer(model: PlantModel, poles: Sequence[complex]) -> ObserverBlock
         A pole in the closed right half plane, a repeated pole, or a pole
         equal to a plant pole (the inverse would not exist).
     """
+    ps = _observer_poles(model, poles)
+    if not ps:
+        n = model.n_states
+        return ObserverBlock((), np.zeros((0, n)), np.zeros((0, 0)), np.zeros((0, 1)), np.zeros((0, 1)), model.index)
+    # one stacked solve for every pole: LAPACK solves each system as alone (the same numbers), without
+    # numpy's per-call overhead (a design's search builds some 11 000 observer blocks)
+    return _observer_block(model, ps, _solve_shifted(np.array(ps), model.A.T, model.C[0]))
+
+
+def _observer_poles(model: PlantModel, poles: Sequence[complex]) -> list[complex]:
+    """``poles`` checked for :func:`modal_observer` (raises its :class:`SpecError`)."""
     plant_poles = model.poles().tolist()
     ps = [_as_pole(p) for p in poles]
     for i, p in enumerate(ps):
@@ -128,24 +159,20 @@ def modal_observer(model: PlantModel, poles: Sequence[complex]) -> ObserverBlock
             raise SpecError(f"observer pole {p.real:g}{p.imag:+g}j is repeated")
         if _near_any(p, plant_poles):
             raise SpecError(f"observer pole {p.real:g}{p.imag:+g}j equals a plant pole of {model.label()}")
-    n = model.n_states
-    Us, Ls, Ts = [], [], []
-    # one stacked solve for every pole: LAPACK solves each system as alone (the same numbers), without
-    # numpy's per-call overhead (a design's search builds some 11 000 observer blocks)
-    rows = _solve_shifted(np.array(ps), model.A.T, model.C[0]) if ps else np.zeros((0, n), complex)
+    return ps
+
+
+def _observer_block(model: PlantModel, ps: list[complex], rows: np.ndarray) -> ObserverBlock:
+    """The observers of ``model`` at the (checked, not empty) poles ``ps`` from their rows ``u = C (pi I - A)^-1``."""
+    k = sum(1 if p.imag == 0 else 2 for p in ps)
+    U, L, T = np.empty((k, model.n_states)), np.zeros((k, k)), np.zeros((k, 1))
+    i = 0
     for p, u in zip(ps, rows, strict=True):
-        if p.imag == 0:
-            Us.append(u.real[None, :])
-            Ls.append(np.array([[p.real]]))
-            Ts.append(np.array([[1.0]]))
-        else:
-            Us.append(np.vstack([u.real, u.imag]))
-            Ls.append(np.array([[p.real, -p.imag], [p.imag, p.real]]))
-            Ts.append(np.array([[1.0], [0.0]]))
-    if not ps:
-        return ObserverBlock((), np.zeros((0, n)), np.zeros((0, 0)), np.zeros((0, 1)), np.zeros((0, 1)), model.index)
-    U = np.vstack(Us)
-    return ObserverBlock(tuple(ps), U, _block_diag(Ls), np.vstack(Ts), U @ model.B, model.index)
+        U[i], L[i, i], T[i, 0] = u.real, p.real, 1.0
+        if p.imag != 0:  # the pair's real block [[s, -w], [w, s]], rows [Re u; Im u], t = [1; 0]
+            U[i + 1], L[i + 1, i + 1], L[i, i + 1], L[i + 1, i] = u.imag, p.real, -p.imag, p.imag
+        i += 1 if p.imag == 0 else 2
+    return ObserverBlock(tuple(ps), U, L, T, U @ model.B, model.index)
 
 
 @dataclass(frozen=True)
@@ -230,31 +257,58 @@ def constraint_vectors(model: PlantModel, poles: Sequence[complex], bank: Observ
     SpecError
         A pole outside the open left half plane, or equal to a plant or an observer pole (named).
     """
-    lams = [complex(p) for p in poles]
+    return list(_assignment_columns(model, poles, bank))
+
+
+def _assignment_columns(model: PlantModel, poles: Sequence[complex], bank: ObserverBank) -> np.ndarray:
+    """:func:`constraint_vectors` as one array (a row per pole)."""
+    lams = _assigned_poles(poles)
     if not lams:
-        return []
-    for lam in lams:
-        _as_pole(lam)  # validates: finite, open left half plane
-    shifts = np.array(lams)
+        return np.zeros((0, bank.n_states + 2), dtype=complex)
     try:
-        nus = _solve_shifted(shifts, model.A, model.B[:, 0])  # eq. 4 on the plant with its integrator
+        nus = _solve_shifted(np.array(lams), model.A, model.B[:, 0])  # eq. 4 on the plant with its integrator
     except np.linalg.LinAlgError:
         for lam in lams:  # which pole: the one whose system alone is singular
             admissible_vector(model, lam)
         raise
-    c = model.C[0]
-    ys = [c @ nu for nu in nus]
+    return _constraint_columns([(model, lams, nus)], bank)[0]
+
+
+def _assigned_poles(poles: Sequence[complex]) -> list[complex]:
+    """``poles`` as complex numbers, each checked: finite, in the open left half plane."""
+    lams = [complex(p) for p in poles]
+    for lam in lams:
+        _as_pole(lam)
+    return lams
+
+
+def _constraint_columns(
+    assignments: Sequence[tuple[PlantModel, list[complex], np.ndarray]], bank: ObserverBank
+) -> list[np.ndarray]:
+    """The columns ``w`` (one row each) of every ``(model, poles, admissible vectors nu)``, the observer
+    systems of all of them solved in one stacked call."""
+    ys = [[model.C[0] @ nu for nu in nus] for model, _, nus in assignments]
     no = bank.n_states
     if no:
         observer_poles = bank.poles()
-        for lam in lams:
-            if _near_any(lam, observer_poles):
-                raise SpecError(f"assigned pole {lam.real:g}{lam.imag:+g}j equals an observer pole")
+        for _, lams, _ in assignments:
+            for lam in lams:
+                if _near_any(lam, observer_poles):
+                    raise SpecError(f"assigned pole {lam.real:g}{lam.imag:+g}j equals an observer pole")
         g, to = bank.G[:, 0], bank.To[:, 0]
-        gammas = _solve_shifted(shifts, bank.Lo, np.array([g - to * y for y in ys]))
+        shifts = np.array([lam for _, lams, _ in assignments for lam in lams])
+        gammas = _solve_shifted(shifts, bank.Lo, np.array([g - to * y for yk in ys for y in yk]))
     else:
-        gammas = np.zeros((len(lams), 0), dtype=complex)
-    return [np.concatenate([[y], gamma, [-y / lam]]) for y, gamma, lam in zip(ys, gammas, lams, strict=True)]
+        gammas = np.zeros((sum(len(lams) for _, lams, _ in assignments), 0), dtype=complex)
+    columns, start = [], 0
+    for (_, lams, _), yk in zip(assignments, ys, strict=True):
+        w = np.empty((len(lams), no + 2), dtype=complex)
+        w[:, 1 : no + 1] = gammas[start : start + len(lams)]
+        for k, (y, lam) in enumerate(zip(yk, lams, strict=True)):
+            w[k, 0], w[k, no + 1] = y, -y / lam
+        columns.append(w)
+        start += len(lams)
+    return columns
 
 
 @dataclass(frozen=True)
@@ -280,7 +334,7 @@ def solve_gains(
     bank: ObserverBank,
     *,
     direct_feedthrough: bool = True,
-    similarity_tol: float = 1e-9,
+    similarity_tol: float = SIMILARITY_TOL,
 ) -> GainSolution:
     """Stack every assignment constraint and solve for ``K = [Ky, Kz, Ki]``.
 
@@ -309,11 +363,19 @@ def solve_gains(
         More independent constraints than gains cannot be met exactly; this
         is reported rather than silently least-squared.
     """
+    columns = [_assignment_columns(a.model, a.poles, bank) for a in assignments]
+    return _gains(assignments, columns, direct_feedthrough, similarity_tol)
+
+
+def _gains(
+    assignments: Sequence[Assignment], columns: Sequence[np.ndarray], direct_feedthrough: bool, similarity_tol: float
+) -> GainSolution:
+    """:func:`solve_gains` from the columns ``w`` of each assignment (one row per pole)."""
     cols: list[np.ndarray] = []
     rhs: list[float] = []
     sources: list[tuple[complex, PlantModel, str]] = []  # what each column is, put in words when one is dropped
-    for a in assignments:
-        for p, w in zip(a.poles, constraint_vectors(a.model, a.poles, bank), strict=True):
+    for a, ws in zip(assignments, columns, strict=True):
+        for p, w in zip(a.poles, ws, strict=True):
             p = complex(p)
             if p.imag != 0:
                 cols += [w.real, w.imag]
@@ -399,6 +461,40 @@ def controller_poles(bank: ObserverBank, K: np.ndarray) -> np.ndarray:
     if not no:
         return np.zeros(0, dtype=complex)
     return np.linalg.eigvals(bank.Lo + np.outer(bank.G[:, 0], np.asarray(K).ravel()[1 : 1 + no]))
+
+
+def esa_design(
+    assignments: Sequence[Assignment],
+    observers: Sequence[tuple[PlantModel, Sequence[complex]]],
+    name: str = "controller",
+    direct_feedthrough: bool = True,
+) -> tuple[Controller, GainSolution, ObserverBank]:
+    """:func:`esa_controller` with observers designed on ``(model, poles)`` (:func:`modal_observer`).
+
+    The same controller, with the rows of every observer and the admissible vectors of every
+    assignment solved in one stacked call, and the observer systems of the constraints in another
+    (LAPACK solves each system of a stack as alone): a design's search builds some 6,000 candidates.
+
+    Raises
+    ------
+    SpecError
+        As :func:`modal_observer` and :func:`solve_gains` (or ``np.linalg.LinAlgError``).
+    """
+    designs = [(model, _observer_poles(model, poles)) for model, poles in observers]
+    lams = [_assigned_poles(a.poles) for a in assignments]
+    groups = [(np.array(ps), model.A.T, model.C[0]) for model, ps in designs if ps]
+    groups += [(np.array(ls), a.model.A, a.model.B[:, 0]) for a, ls in zip(assignments, lams, strict=True) if ls]
+    if not groups or len({M.shape for _, M, _ in groups}) > 1 or not all(lams):
+        return esa_controller(assignments, [modal_observer(m, p) for m, p in observers], name, direct_feedthrough)
+    try:
+        solved = iter(_solve_shifted_groups(groups))
+    except np.linalg.LinAlgError:  # the system of a plant pole: which one, as the calls one by one say
+        return esa_controller(assignments, [modal_observer(m, p) for m, p in observers], name, direct_feedthrough)
+    blocks = [_observer_block(model, ps, next(solved)) for model, ps in designs if ps]
+    bank = ObserverBank.of(blocks)
+    parts = [(a.model, ls, next(solved)) for a, ls in zip(assignments, lams, strict=True)]
+    sol = _gains(assignments, _constraint_columns(parts, bank), direct_feedthrough, SIMILARITY_TOL)
+    return realise_controller(sol.K, bank, name), sol, bank
 
 
 def esa_controller(

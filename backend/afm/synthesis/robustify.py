@@ -55,9 +55,7 @@ from afm.synthesis.esa import (
     GainSolution,
     ObserverBank,
     controller_poles,
-    modal_observer,
-    realise_controller,
-    solve_gains,
+    esa_design,
 )
 from afm_shared.schemas import ComplexPole, ConstraintBlock, ControllerSpec, ModelRef, PoleSearch, slot_size
 
@@ -169,14 +167,12 @@ def build_controller(
     blocks: list[Block], poles, name: str, direct_feedthrough: bool = True
 ) -> tuple[Controller, GainSolution, ObserverBank]:
     """Observers, gains and realisation for decoded poles (one candidate)."""
-    obs = [modal_observer(blk.model, o) for blk, (_, o) in zip(blocks, poles, strict=True)]
-    bank = ObserverBank.of(obs)
-    sol = solve_gains(
+    return esa_design(
         [Assignment(blk.model, p) for blk, (p, _) in zip(blocks, poles, strict=True)],
-        bank,
-        direct_feedthrough=direct_feedthrough,
+        [(blk.model, o) for blk, (_, o) in zip(blocks, poles, strict=True)],
+        name,
+        direct_feedthrough,
     )
-    return realise_controller(sol.K, bank, name), sol, bank
 
 
 def compensator_is_stable(ctl: Controller, poles: tuple[float, float]) -> bool:

@@ -397,11 +397,11 @@ def _gains(
     c = 1.0 / np.maximum(np.abs(Wr).max(axis=0), 1e-300)
     Ws = Wr * c[None, :]
     unit = Ws / np.linalg.norm(Ws, axis=0)[None, :]
-    similar = np.abs(unit.T @ unit) > 1.0 - similarity_tol
+    similar = (np.abs(unit.T @ unit) > 1.0 - similarity_tol).tolist()  # a few columns: Python's lists are faster
     keep: list[int] = []
     dropped: list[str] = []
     for j in range(Ws.shape[1]):
-        if keep and similar[j, keep].any():
+        if any(similar[j][k] for k in keep):
             p, model, part = sources[j]
             dropped.append(f"{p.real:g}{p.imag:+g}j on {model.label()}{part}")
             continue

@@ -78,14 +78,15 @@ def main(quick: bool = False) -> dict:
     step_analysis(grid, ctl, horizon_s=0.4, n_steps=4000)  # compile the kernel
     ours = timed(lambda: step_analysis(grid, ctl, horizon_s=0.4, n_steps=4000), repeat=5 if quick else 20)
     workers = usable_cores()  # what `afm design` and the service's design jobs use
-    # in turn within each round: the design's ratio to python-control's analysis is taken in the same minutes
+    # in turn within each round: the design's ratio to python-control's analysis is taken in the same minutes;
+    # five rounds, as this VM's speed changes within a minute (one of three rounds took 1.5x another, 2026-12-25)
     t = timed_in_turn(
         {
             "preset": lambda: run_design(load_preset("paper"), workers=workers),
             "one_process": lambda: run_design(load_preset("paper"), workers=1),
             "python_control": lambda: python_control_analysis(grid, ctl),
         },
-        repeat=1 if quick else 3,
+        repeat=1 if quick else 5,
     )
     peer = t["python_control"]
     res = {

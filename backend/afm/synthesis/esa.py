@@ -475,21 +475,38 @@ def esa_design(
     assignment solved in one stacked call, and the observer systems of the constraints in another
     (LAPACK solves each system of a stack as alone): a design's search builds some 6,000 candidates.
 
+    Parameters
+    ----------
+    assignments : sequence of Assignment
+        The poles to assign on each model (eq. 13).
+    observers : sequence of (PlantModel, sequence of complex)
+        Each block of observers: its model and its poles (eq. 7).
+    name, direct_feedthrough
+        As :func:`esa_controller`.
+
+    Returns
+    -------
+    Controller, GainSolution, ObserverBank
+
     Raises
     ------
     SpecError
         As :func:`modal_observer` and :func:`solve_gains` (or ``np.linalg.LinAlgError``).
     """
+
+    def step_by_step():  # model by model, as esa_controller's callers do: also what names a singular system
+        return esa_controller(assignments, [modal_observer(m, p) for m, p in observers], name, direct_feedthrough)
+
     designs = [(model, _observer_poles(model, poles)) for model, poles in observers]
     lams = [_assigned_poles(a.poles) for a in assignments]
     groups = [(np.array(ps), model.A.T, model.C[0]) for model, ps in designs if ps]
     groups += [(np.array(ls), a.model.A, a.model.B[:, 0]) for a, ls in zip(assignments, lams, strict=True) if ls]
     if not groups or len({M.shape for _, M, _ in groups}) > 1 or not all(lams):
-        return esa_controller(assignments, [modal_observer(m, p) for m, p in observers], name, direct_feedthrough)
+        return step_by_step()
     try:
         solved = iter(_solve_shifted_groups(groups))
-    except np.linalg.LinAlgError:  # the system of a plant pole: which one, as the calls one by one say
-        return esa_controller(assignments, [modal_observer(m, p) for m, p in observers], name, direct_feedthrough)
+    except np.linalg.LinAlgError:  # the system of a plant pole
+        return step_by_step()
     blocks = [_observer_block(model, ps, next(solved)) for model, ps in designs if ps]
     bank = ObserverBank.of(blocks)
     parts = [(a.model, ls, next(solved)) for a, ls in zip(assignments, lams, strict=True)]

@@ -10,6 +10,7 @@ A diagnostic, not a benchmark: the wrappers add their own small cost.
 from __future__ import annotations
 
 import collections
+import functools
 import time
 
 import numpy as np
@@ -26,10 +27,26 @@ def _timed(label, fn):
     return counting(fn, label, SECONDS, CALLS)
 
 
+def _timed_by_result(label, fn):
+    """``fn`` timed and counted under ``label(its result)``."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        t0 = time.perf_counter()
+        out = fn(*args, **kwargs)
+        SECONDS[label(out)] += time.perf_counter() - t0
+        CALLS[label(out)] += 1
+        return out
+
+    return wrapper
+
+
 def main() -> None:
     for name in ("build_controller", "controller_poles", "compensator_is_stable", "stack_closed_loops",
-                 "step_analysis", "check_specs"):  # fmt: skip
+                 "check_specs"):  # fmt: skip
         setattr(rb, name, _timed(name, getattr(rb, name)))
+    # a candidate's steps, by the models analysed: all of them, or the first robustify.STEP_SCREEN and then the others
+    rb.step_analysis = _timed_by_result(lambda an: f"step_analysis on {an.n_models} model(s)", rb.step_analysis)
     # a stability check of a candidate, stopped early or not (Objective._screen), by its stage and loops
     rb.Objective._screen = _timed(lambda self, key, stage, loops, *a: f"stability check: {key}, {len(loops)} loops",
                                   rb.Objective._screen)  # fmt: skip
@@ -44,8 +61,10 @@ def main() -> None:
     finally:
         rb.np.linalg.eigvals = eigvals
     print(f"paper preset design: {total:.2f} s")
-    for key, sec in SECONDS.most_common(25):
-        print(f"{sec:8.2f} s {100 * sec / total:5.1f} % {CALLS[key]:7d} calls  {key}")
+    shown = [key for key, _ in SECONDS.most_common(25)]
+    shown += [key for key in SECONDS if key.startswith("step_analysis") and key not in shown]
+    for key in shown:
+        print(f"{SECONDS[key]:8.2f} s {100 * SECONDS[key] / total:5.1f} % {CALLS[key]:7d} calls  {key}")
 
 
 if __name__ == "__main__":

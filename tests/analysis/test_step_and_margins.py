@@ -4,7 +4,14 @@ import control
 import numpy as np
 import pytest
 
-from afm.analysis import ClosedLoopStack, check_specs, stability_margins, step_analysis, worst_model
+from afm.analysis import (
+    ClosedLoopStack,
+    check_specs,
+    loop_frequency_response,
+    stability_margins,
+    step_analysis,
+    worst_model,
+)
 from afm.analysis.step import _expm_metrics
 from afm.design import controller_from_doc
 from afm.model.controller import closed_loop
@@ -73,6 +80,18 @@ def test_margins_match_python_control(grid, paper_design):
         assert pm[j] == pytest.approx(np.min(np.abs(pms)), abs=0.05)
         if len(gms):
             assert gm[j] == pytest.approx(20 * np.log10(gms[np.argmin(np.abs(np.log(gms)))]), abs=0.05)
+
+
+def test_the_frequency_response_is_the_same_evaluated_in_blocks_and_refuses_a_grid_that_is_not_1d(grid, paper_design):
+    ctl, models = controller_from_doc(paper_design.c1), grid.subset([0, 89])
+    w = np.logspace(0, 5, 200)  # more than one block of frequencies, and a block cut short
+    L = loop_frequency_response(models, ctl, w)
+    assert L.shape == (2, 200)
+    assert np.array_equal(L[:, 150:], loop_frequency_response(models, ctl, w[150:]))
+    with pytest.raises(ValueError, match=r"1-D array of frequencies \(rad/s\), got shape \(2, 100\)"):
+        loop_frequency_response(models, ctl, w.reshape(2, 100))
+    with pytest.raises(ValueError, match="1-D array of frequencies"):
+        stability_margins(models, ctl, w.reshape(2, 100))
 
 
 def test_worst_model_is_the_unstable_one_first():

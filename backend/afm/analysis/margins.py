@@ -60,13 +60,17 @@ def _response(lam: np.ndarray, res: np.ndarray, omega: np.ndarray) -> np.ndarray
     return out
 
 
-def loop_frequency_response(models: ModelSet, ctl: Controller, omega: np.ndarray) -> np.ndarray:
-    """``L(j omega)`` for every model, shape (g, len(omega))."""
+def _frequency_grid(omega) -> np.ndarray:
     omega = np.asarray(omega, dtype=float)
     if omega.ndim != 1:
         raise ValueError(f"omega must be a 1-D array of frequencies (rad/s), got shape {omega.shape}")
+    return omega
+
+
+def loop_frequency_response(models: ModelSet, ctl: Controller, omega: np.ndarray) -> np.ndarray:
+    """``L(j omega)`` for every model, shape (g, len(omega))."""
     lam, res = _loop_residues(models, ctl)
-    return _response(lam, res, omega)
+    return _response(lam, res, _frequency_grid(omega))
 
 
 def _bisect_all(f, lo: np.ndarray, hi: np.ndarray, iters: int = 40) -> np.ndarray:
@@ -97,8 +101,7 @@ def stability_margins(
     wc_rad_s : ndarray (g,)
         Gain-crossover frequency of the reported phase margin.
     """
-    if omega is None:
-        omega = np.logspace(-1, 6.5, 3000)
+    omega = np.logspace(-1, 6.5, 3000) if omega is None else _frequency_grid(omega)
     lam, res = _loop_residues(models, ctl)
     L = _response(lam, res, omega)
     g = L.shape[0]

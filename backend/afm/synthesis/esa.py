@@ -71,11 +71,7 @@ def _solve_shifted(shifts: np.ndarray, M: np.ndarray, b: np.ndarray) -> np.ndarr
 
     Raises ``np.linalg.LinAlgError`` when one of them is singular (the caller says which).
     """
-    n = M.shape[0]
-    stack = shifts[:, None, None] * np.eye(n) - M
-    rhs = np.empty((shifts.size, n, 1), dtype=complex)
-    rhs[:, :, 0] = b
-    return np.linalg.solve(stack, rhs)[..., 0]
+    return _solve_shifted_groups([(shifts, M, b)])[0]
 
 
 def _solve_shifted_groups(groups: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> list[np.ndarray]:

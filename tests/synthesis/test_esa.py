@@ -75,6 +75,15 @@ def test_quasi_similar_constraints_are_dropped_and_reported(grid):
     assert len(sol.dropped) == 1 and "-300" in sol.dropped[0]
 
 
+def test_a_quasi_similar_pair_is_dropped_with_both_its_parts_named(grid):
+    a = grid[64]
+    pair = complex(-300.0, 100.0)
+    bank = ObserverBank.of([modal_observer(a, [-200.0, -700.0, complex(-900.0, 300.0)])])
+    sol = solve_gains([Assignment(a, (-20.0, pair, -5000.0)), Assignment(a, (pair, -220.0))], bank)
+    label = f"-300+100j on {a.label()}"
+    assert sol.dropped == (f"{label} (re)", f"{label} (im)") and sol.n_constraints == 7
+
+
 @pytest.mark.parametrize("bad", [0.0, 15.0, complex(2.0, 3.0), float("nan"), float("inf")])
 def test_poles_outside_the_open_left_half_plane_are_refused(nominal, bad):
     with pytest.raises(SpecError):

@@ -46,11 +46,12 @@ def _near_any(p: complex, others: Sequence[complex]) -> bool:
     A loop over Python numbers: ``others`` is a handful of poles, and a design's search asks some 70 000
     times (with numpy's per-call overhead this check was a tenth of a design's time).
     """
-    scale, pc = max(1.0, abs(p)), p.conjugate()
+    scale, pr, pc = max(1.0, abs(p)), p.real, p.conjugate() if p.imag else None
     for o in others:
         o = complex(o)
         tol = _POLE_TOL * max(scale, abs(o))
-        if abs(o - p) <= tol or abs(o - pc) <= tol:
+        # |o - p| and |o - conj p| are at least their real part: most poles are told apart by it alone
+        if abs(o.real - pr) <= 2.0 * tol and (abs(o - p) <= tol or (pc is not None and abs(o - pc) <= tol)):
             return True
     return False
 
@@ -283,26 +284,21 @@ def _constraint_columns(
 ) -> list[np.ndarray]:
     """The columns ``w`` (one row each) of every ``(model, poles, admissible vectors nu)``, the observer
     systems of all of them solved in one stacked call."""
-    ys = [[model.C[0] @ nu for nu in nus] for model, _, nus in assignments]
     no = bank.n_states
+    shifts = np.array([lam for _, lams, _ in assignments for lam in lams])
+    w = np.empty((shifts.size, no + 2), dtype=complex)
+    w[:, 0] = [model.C[0] @ nu for model, _, nus in assignments for nu in nus]
     if no:
         observer_poles = bank.poles()
         for _, lams, _ in assignments:
             for lam in lams:
                 if _near_any(lam, observer_poles):
                     raise SpecError(f"assigned pole {lam.real:g}{lam.imag:+g}j equals an observer pole")
-        g, to = bank.G[:, 0], bank.To[:, 0]
-        shifts = np.array([lam for _, lams, _ in assignments for lam in lams])
-        gammas = _solve_shifted(shifts, bank.Lo, np.array([g - to * y for yk in ys for y in yk]))
-    else:
-        gammas = np.zeros((sum(len(lams) for _, lams, _ in assignments), 0), dtype=complex)
+        w[:, 1 : no + 1] = _solve_shifted(shifts, bank.Lo, bank.G[:, 0] - bank.To[:, 0] * w[:, :1])
+    w[:, no + 1] = -w[:, 0] / shifts
     columns, start = [], 0
-    for (_, lams, _), yk in zip(assignments, ys, strict=True):
-        w = np.empty((len(lams), no + 2), dtype=complex)
-        w[:, 1 : no + 1] = gammas[start : start + len(lams)]
-        for k, (y, lam) in enumerate(zip(yk, lams, strict=True)):
-            w[k, 0], w[k, no + 1] = y, -y / lam
-        columns.append(w)
+    for _, lams, _ in assignments:
+        columns.append(w[start : start + len(lams)])
         start += len(lams)
     return columns
 
@@ -367,21 +363,18 @@ def _gains(
     assignments: Sequence[Assignment], columns: Sequence[np.ndarray], direct_feedthrough: bool, similarity_tol: float
 ) -> GainSolution:
     """:func:`solve_gains` from the columns ``w`` of each assignment (one row per pole)."""
-    cols: list[np.ndarray] = []
+    poles = [(complex(p), a.model) for a in assignments for p in a.poles]
+    ws = columns[0] if len(columns) == 1 else np.concatenate(columns)
+    rows: list[int] = []  # of [Re w; Im w]: a real pole gives its real part, a pair both (one complex constraint)
     rhs: list[float] = []
-    sources: list[tuple[complex, PlantModel, str]] = []  # what each column is, put in words when one is dropped
-    for a, ws in zip(assignments, columns, strict=True):
-        for p, w in zip(a.poles, ws, strict=True):
-            p = complex(p)
-            if p.imag != 0:
-                cols += [w.real, w.imag]
-                rhs += [1.0, 0.0]
-                sources += [(p, a.model, " (re)"), (p, a.model, " (im)")]
-            else:
-                cols.append(w.real)
-                rhs.append(1.0)
-                sources.append((p, a.model, ""))
-    W = np.array(cols).T
+    for i, (p, _) in enumerate(poles):
+        if p.imag != 0:
+            rows += [i, len(poles) + i]
+            rhs += [1.0, 0.0]
+        else:
+            rows.append(i)
+            rhs.append(1.0)
+    W = np.concatenate([ws.real, ws.imag])[rows].T
     if not direct_feedthrough:
         W = W[1:]  # the row of Ky: structurally zero
     omega = np.array(rhs)
@@ -398,7 +391,8 @@ def _gains(
     dropped: list[str] = []
     for j in range(Ws.shape[1]):
         if any(similar[j][k] for k in keep):
-            p, model, part = sources[j]
+            p, model = poles[rows[j] % len(poles)]
+            part = "" if p.imag == 0 else " (re)" if rows[j] < len(poles) else " (im)"
             dropped.append(f"{p.real:g}{p.imag:+g}j on {model.label()}{part}")
             continue
         keep.append(j)
@@ -420,7 +414,7 @@ def _gains(
     residual = float(np.abs(K @ W[:, keep] - omega[keep]).max())
     if not direct_feedthrough:
         K = np.concatenate([[0.0], K])
-    return GainSolution(K, len(cols), rank, cond, residual, tuple(dropped), n_gains)
+    return GainSolution(K, len(rows), rank, cond, residual, tuple(dropped), n_gains)
 
 
 def realise_controller(K: np.ndarray, bank: ObserverBank, name: str = "controller") -> Controller:

@@ -2,8 +2,8 @@
 
 Usage: ``python bench/design_stages.py``. Wraps the functions the search's objective
 (:class:`afm.synthesis.robustify.Objective`) calls, runs one paper-preset design, prints the
-seconds and calls per stage, most first (the stages nest: a radius includes its eigenvalues, a
-candidate's whole score every stage of it).
+seconds and calls per stage, most first (candidates, for the whole scores and the builds of their
+controllers; the stages nest: a radius includes its eigenvalues, a candidate's whole score every stage of it).
 A diagnostic, not a benchmark: the wrappers add their own small cost.
 """
 
@@ -41,9 +41,22 @@ def _timed_by_result(label, fn):
     return wrapper
 
 
+def _per_candidate(label, fn):
+    """``fn(self_or_candidates, ...)`` timed under ``label``, counting the candidates it takes (its list argument)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        t0 = time.perf_counter()
+        out = fn(*args, **kwargs)
+        SECONDS[label] += time.perf_counter() - t0
+        CALLS[label] += len(out)
+        return out
+
+    return wrapper
+
+
 def main() -> None:
-    for name in ("build_controller", "controller_poles", "compensator_is_stable", "stack_closed_loops",
-                 "check_specs"):  # fmt: skip
+    for name in ("controller_poles", "compensator_is_stable", "stack_closed_loops", "check_specs"):
         setattr(rb, name, _timed(name, getattr(rb, name)))
     # a candidate's steps, by the models analysed: all of them, or the first robustify.STEP_SCREEN and then the others
     rb.step_analysis = _timed_by_result(lambda an: f"step_analysis on {an.n_models} model(s)", rb.step_analysis)
@@ -51,7 +64,8 @@ def main() -> None:
     rb.Objective._screen = _timed(lambda self, key, stage, loops, *a: f"stability check: {key}, {len(loops)} loops",
                                   rb.Objective._screen)  # fmt: skip
     # the whole of a candidate's score: what the search's scoring processes share; the rest of the design runs in one
-    rb.Objective.__call__ = _timed("a candidate's score, whole (Objective)", rb.Objective.__call__)
+    rb.Objective.scores = _per_candidate("candidates' scores, whole (Objective.scores)", rb.Objective.scores)
+    rb.esa_designs = _per_candidate("their controllers, built a generation at a time (esa_designs)", rb.esa_designs)
     eigvals = np.linalg.eigvals
     rb.np.linalg.eigvals = _timed(lambda a: f"eigvals {np.shape(a)}", eigvals)
     try:

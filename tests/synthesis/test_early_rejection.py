@@ -27,12 +27,12 @@ def paper_search():
     score it had to beat and the candidate's full score (every model), and how many models each step
     analysis of a candidate took (a count per number of models)."""
     calls = []
-    score, analysis = Objective.__call__, robustify.step_analysis
+    scores, analysis = Objective.scores, robustify.step_analysis
     analysed: collections.Counter = collections.Counter()
 
-    def recording(self, x, reject_above=math.inf):
-        got = score(self, x, reject_above)
-        calls.append((reject_above, got, score(self, x)))
+    def recording(self, xs, reject_above):
+        got = scores(self, xs, reject_above)
+        calls.extend(zip(reject_above, got, scores(self, xs, np.full(len(xs), math.inf)), strict=True))
         return got
 
     def counted(*args, **kwargs):
@@ -41,7 +41,7 @@ def paper_search():
         return an
 
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(Objective, "__call__", recording)
+        mp.setattr(Objective, "scores", recording)
         mp.setattr(robustify, "step_analysis", counted)
         doc = run_design(load_preset("paper"), workers=1).to_document()
     return dumps_design(doc), calls, analysed

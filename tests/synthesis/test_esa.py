@@ -3,15 +3,18 @@
 import numpy as np
 import pytest
 
+import afm.synthesis.esa as esa
 from afm.errors import SpecError
 from afm.model.controller import closed_loop
 from afm.synthesis.esa import (
+    DESIGN_ERRORS,
     Assignment,
     ObserverBank,
     constraint_vector,
     constraint_vectors,
     esa_controller,
     esa_design,
+    esa_designs,
     modal_observer,
     solve_gains,
 )
@@ -149,3 +152,67 @@ def test_a_design_from_poles_refuses_what_the_step_by_step_design_refuses(nomina
         esa_design([Assignment(nominal, (-20.0, -300.0))], [(nominal, [pade_pole])])
     with pytest.raises(SpecError, match="equals an observer pole"):
         esa_design([Assignment(nominal, (-20.0, -700.0, -300.0))], [(nominal, [-700.0])])
+
+
+def _designed_alone(candidate, direct_feedthrough):
+    try:
+        return esa_design(*candidate, "c", direct_feedthrough)
+    except DESIGN_ERRORS as exc:
+        return exc
+
+
+def _same_design(a, b):
+    if isinstance(a, Exception) or isinstance(b, Exception):
+        return type(a) is type(b) and str(a) == str(b)
+    (ctl, sol, bank), (ref, ref_sol, ref_bank) = a, b
+    arrays = [(getattr(ctl, n), getattr(ref, n)) for n in ("Ac", "Bcy", "Bcr", "Cc", "Dcy", "Dcr", "Bcu")]
+    arrays += [(sol.K, ref_sol.K), (bank.Lo, ref_bank.Lo), (bank.To, ref_bank.To), (bank.G, ref_bank.G)]
+    arrays += [(getattr(x, n), getattr(y, n)) for x, y in zip(bank.blocks, ref_bank.blocks) for n in "ULTG"]
+    return (
+        all(x.shape == y.shape and x.tobytes() == y.tobytes() for x, y in arrays)
+        and len(bank.blocks) == len(ref_bank.blocks)
+        and [(b.poles, b.model_index) for b in bank.blocks] == [(b.poles, b.model_index) for b in ref_bank.blocks]
+        and (sol.n_constraints, sol.rank, sol.dropped, sol.n_gains) == (ref_sol.n_constraints, ref_sol.rank,
+                                                                          ref_sol.dropped, ref_sol.n_gains)
+        and np.float64(sol.cond_scaled).tobytes() == np.float64(ref_sol.cond_scaled).tobytes()
+        and np.float64(sol.residual).tobytes() == np.float64(ref_sol.residual).tobytes()
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("direct_feedthrough", [True, False])
+def test_candidates_designed_together_are_those_designed_alone_to_the_last_bit(grid, direct_feedthrough, monkeypatch):
+    nom, worst = grid[64], grid[89]
+    pade_pole = -2 / nom.delay_s
+    rng = np.random.default_rng(7)
+
+    def candidate(pair=True):
+        obs = [-(10 ** rng.uniform(2, 3.5)), complex(-(10 ** rng.uniform(2.5, 3.5)), 10 ** rng.uniform(2, 3.5))]
+        assigned = (-20.0, complex(-(10 ** rng.uniform(2, 3)), 10 ** rng.uniform(1.5, 2.5)), -5000.0) if pair else (
+            -20.0, -(10 ** rng.uniform(2, 3)), -5000.0)  # fmt: skip
+        # as many constraints as gains (5 observer states, the integrator and Ky): solved, not least-squared
+        columns = len(assigned) + sum(complex(p).imag != 0 for p in assigned)
+        worst_poles = tuple(-(10 ** rng.uniform(1, 3)) for _ in range((7 if direct_feedthrough else 6) - columns))
+        return ([Assignment(nom, assigned), Assignment(worst, worst_poles)],
+                [(nom, obs), (worst, [-(10 ** rng.uniform(1.5, 2.5)), -250.0])])  # fmt: skip
+
+    candidates = [candidate(pair=k % 3 != 0) for k in range(24)]  # two structures, mixed
+    # and those each take a path of their own: refused poles, a singular system, a constraint dropped
+    candidates += [
+        ([Assignment(nom, (-20.0, -300.0, 15.0))], [(nom, [-700.0, -900.0])]),  # right half plane
+        ([Assignment(nom, (-20.0, -300.0))], [(nom, [-700.0, -700.0])]),  # a repeated observer pole
+        ([Assignment(nom, (-20.0, pade_pole, -300.0))], [(nom, [-700.0, -900.0])]),  # a plant pole
+        ([Assignment(nom, (-20.0, -700.0, -300.0))], [(nom, [-700.0, -900.0])]),  # an observer pole
+        ([Assignment(nom, (-20.0, -300.0, -220.0, -5000.0))], [(nom, [-700.0])]),  # more constraints than gains
+        ([Assignment(nom, (-20.0, -300.0, -220.0)), Assignment(nom, (-300.0,))], [(nom, [-200.0, -700.0])]),
+    ]
+    candidates.insert(5, candidates.pop())  # each result in its candidate's place
+    by_itself = []
+    monkeypatch.setattr(esa, "esa_design", lambda *args: by_itself.append(args) or esa_design(*args))
+    together = esa_designs(candidates, "c", direct_feedthrough)
+    monkeypatch.undo()
+    alone = [_designed_alone(c, direct_feedthrough) for c in candidates]
+    # the 24 of the two structures designed together; alone: the singular system with the observer pole of its
+    # structure, the constraints more than gains and the one dropped (those refused before any solve: not at all)
+    assert len(by_itself) == 4
+    assert all(_same_design(a, b) for a, b in zip(together, alone, strict=True))
+    assert sum(isinstance(a, Exception) for a in alone) == 5 and alone[5][1].dropped  # each path was taken

@@ -504,6 +504,193 @@ def esa_design(
     return realise_controller(sol.K, bank, name), sol, bank
 
 
+#: what a candidate's design may raise for its poles (a search scores it as invalid)
+DESIGN_ERRORS = (SpecError, np.linalg.LinAlgError, ValueError)
+
+#: a candidate of :func:`esa_designs`: its assignments and its observers' ``(model, poles)``
+Candidate = tuple[Sequence[Assignment], Sequence[tuple[PlantModel, Sequence[complex]]]]
+
+
+def esa_designs(
+    candidates: Sequence[Candidate], name: str = "controller", direct_feedthrough: bool = True
+) -> list[tuple[Controller, GainSolution, ObserverBank] | Exception]:
+    """:func:`esa_design` of many candidates: each one's controller, or the error it raises for that one.
+
+    The same numbers to the last bit, without numpy's per-call overhead: a search's generation
+    (some 55 candidates) is designed in one pass. Candidates of one structure (the same models, the
+    same real and complex poles in the same places) are designed together, each step one call on the
+    stack of them all: element by element as alone, and LAPACK's solves and SVDs on each matrix of a
+    stack as alone; the dot products stay one per pole. A candidate that needs a path of its own
+    (a singular system, a quasi-similar constraint dropped, fewer independent constraints than
+    gains) is designed alone by :func:`esa_design`.
+
+    Parameters
+    ----------
+    candidates : sequence of (assignments, observers)
+        Each candidate's arguments of :func:`esa_design`.
+    name, direct_feedthrough
+        As :func:`esa_design`, for all of them.
+
+    Returns
+    -------
+    list
+        Per candidate, in order: ``(Controller, GainSolution, ObserverBank)``, or the exception of
+        :data:`DESIGN_ERRORS` that :func:`esa_design` raises for it.
+    """
+    out: list = [None] * len(candidates)
+    together: dict[tuple, list[tuple[int, list, list]]] = {}
+    for i, (assignments, observers) in enumerate(candidates):
+        try:
+            designs = [(model, _observer_poles(model, poles)) for model, poles in observers]
+            lams = [_assigned_poles(a.poles) for a in assignments]
+        except DESIGN_ERRORS as exc:
+            out[i] = exc
+            continue
+        structure = (
+            tuple((id(model), tuple(p.imag != 0 for p in ps)) for model, ps in designs),
+            tuple((id(a.model), tuple(lam.imag != 0 for lam in ls)) for a, ls in zip(assignments, lams, strict=True)),
+        )
+        together.setdefault(structure, []).append((i, designs, lams))
+    for members in together.values():
+        alone = _design_together(candidates, members, name, direct_feedthrough, out)
+        for i in alone:
+            try:
+                out[i] = esa_design(*candidates[i], name, direct_feedthrough)
+            except DESIGN_ERRORS as exc:
+                out[i] = exc
+    return out
+
+
+def _design_together(
+    candidates: Sequence[Candidate], members: list[tuple[int, list, list]], name: str, direct_feedthrough: bool, out
+) -> list[int]:
+    """:func:`esa_designs` of candidates of one structure, written into ``out``: the candidates left to design alone."""
+    index = [i for i, _, _ in members]
+    _, designs, lams = members[0]
+    assignments = candidates[index[0]][0]
+    blocks = [(model, len(ps), [p.imag != 0 for p in ps]) for model, ps in designs if ps]
+    systems = [(model.A.T, model.C[0]) for model, k, _ in blocks for _ in range(k)]
+    systems += [(a.model.A, a.model.B[:, 0]) for a, ls in zip(assignments, lams, strict=True) for _ in ls]
+    if not blocks or not all(lams) or len({M.shape for M, _ in systems}) > 1:
+        return index  # esa_design's own paths (no observer, no pole to assign, models of different orders)
+    n, c = systems[0][0].shape[0], len(members)
+    # 1. the rows of every observer and the admissible vectors of every assignment: one stacked solve
+    shifts = np.array([[p for _, ps in d for p in ps] + [lam for ls in lm for lam in ls] for _, d, lm in members])
+    stack = shifts[:, :, None, None] * np.eye(n) - np.array([M for M, _ in systems])
+    rhs = np.empty((c, len(systems), n, 1), dtype=complex)
+    rhs[..., 0] = np.array([b for _, b in systems])
+    try:
+        x = np.linalg.solve(stack.reshape(-1, n, n), rhs.reshape(-1, n, 1)).reshape(c, len(systems), n)
+    except np.linalg.LinAlgError:  # the system of a plant pole: esa_design names it
+        return index
+    # 2. the observer blocks (eqs. 7, 17) and their bank
+    parts, start, row = [], 0, 0
+    no = sum(sum(2 if cx else 1 for cx in kinds) for _, _, kinds in blocks)
+    Lo, To = np.zeros((c, no, no)), np.zeros((c, no, 1))
+    for model, k, kinds in blocks:
+        size = sum(2 if cx else 1 for cx in kinds)
+        U, L, T = np.empty((c, size, n)), np.zeros((c, size, size)), np.zeros((c, size, 1))
+        i = 0
+        for j, cx in enumerate(kinds):
+            u, p = x[:, start + j], shifts[:, start + j]
+            U[:, i], L[:, i, i], T[:, i, 0] = u.real, p.real, 1.0
+            if cx:  # the pair's real block [[s, -w], [w, s]], rows [Re u; Im u], t = [1; 0]
+                U[:, i + 1], L[:, i + 1, i + 1], L[:, i, i + 1], L[:, i + 1, i] = u.imag, p.real, -p.imag, p.imag
+            i += 2 if cx else 1
+        G = U @ model.B
+        parts.append((model, start, k, U, L, T, G))
+        Lo[:, row : row + size, row : row + size], To[:, row : row + size] = L, T
+        start, row = start + k, row + size
+    Go = np.concatenate([G for *_, G in parts], axis=1)
+    banks = []
+    for m, (_, d, _) in enumerate(members):
+        observed = [ps for _, ps in d if ps]
+        of_m = [ObserverBlock(tuple(ps), U[m], L[m], T[m], G[m], model.index)
+                for (model, _, _, U, L, T, G), ps in zip(parts, observed, strict=True)]  # fmt: skip
+        banks.append(ObserverBank(tuple(of_m), Lo[m], To[m], Go[m]))
+    # 3. the constraint columns w = [C nu; gamma; xi] of every assigned pole (eq. 14)
+    alive = []
+    for m, (i, _, lm) in enumerate(members):
+        poles = banks[m].poles()
+        near = next((lam for ls in lm for lam in ls if _near_any(lam, poles)), None)
+        if near is None:
+            alive.append(m)
+        else:
+            out[i] = SpecError(f"assigned pole {near.real:g}{near.imag:+g}j equals an observer pole")
+    if not alive:
+        return []
+    lam, nus = shifts[alive, start:], x[alive, start:]
+    w = np.empty((len(alive), lam.shape[1], no + 2), dtype=complex)
+    # C nu: a dot product per pole, as alone (a product of stacks may sum in another order)
+    outputs = [model.C[0] for a, ls in zip(assignments, lams, strict=True) for model in [a.model] * len(ls)]
+    w[:, :, 0] = [[cy @ nu for cy, nu in zip(outputs, nm, strict=True)] for nm in nus]
+    stack = lam[:, :, None, None] * np.eye(no) - Lo[alive][:, None]
+    rhs = Go[alive][:, None, :, 0] - To[alive][:, None, :, 0] * w[:, :, :1]
+    try:
+        gammas = np.linalg.solve(stack.reshape(-1, no, no), rhs.reshape(-1, no, 1))
+    except np.linalg.LinAlgError:
+        return [index[m] for m in alive]
+    w[:, :, 1 : no + 1] = gammas.reshape(len(alive), -1, no)
+    w[:, :, no + 1] = -w[:, :, 0] / lam
+    # 4. the gains: K W = Omega (eq. 15), W equilibrated; its SVD for the rank and the condition number
+    rows, omega = [], []
+    for j, cx in enumerate(lam[0].imag != 0):  # the same kinds for all: a real pole its real part, a pair both
+        rows += [j, lam.shape[1] + j] if cx else [j]
+        omega += [1.0, 0.0] if cx else [1.0]
+    W = np.concatenate([w.real, w.imag], axis=1)[:, rows].transpose(0, 2, 1)
+    if not direct_feedthrough:
+        W = W[:, 1:]  # the row of Ky: structurally zero
+    n_gains, n_cols = W.shape[1], W.shape[2]
+    r = 1.0 / np.maximum(np.abs(W).max(axis=2), 1e-300)
+    Wr = W * r[:, :, None]
+    col = 1.0 / np.maximum(np.abs(Wr).max(axis=1), 1e-300)
+    Ws = Wr * col[:, None, :]
+    unit = Ws / np.linalg.norm(Ws, axis=1)[:, None, :]
+    similar = np.abs(unit.transpose(0, 2, 1) @ unit) > 1.0 - SIMILARITY_TOL
+    try:
+        sv = np.linalg.svd(Ws, compute_uv=False)
+    except np.linalg.LinAlgError:
+        return [index[m] for m in alive]
+    rank = np.sum(sv > sv[:, :1] * 1e-12, axis=1)
+    # together: every constraint kept (none quasi-similar to an earlier one), as many as gains, independent
+    square = ~np.tril(similar, -1).any(axis=(1, 2)) & (rank == n_gains) & (n_cols == n_gains)
+    alone = [index[alive[m]] for m in np.flatnonzero(~square)]
+    take = np.flatnonzero(square)
+    if not take.size:
+        return alone
+    ok = np.array(omega) * col[take]
+    try:
+        Ks = np.linalg.solve(Ws[take].transpose(0, 2, 1), ok[..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        return alone + [index[alive[m]] for m in take]
+    K = Ks * r[take]
+    every = list(range(n_cols))
+    residual = [float(np.abs(K[t] @ W[m][:, every] - np.array(omega)).max()) for t, m in enumerate(take)]
+    if not direct_feedthrough:
+        K = np.concatenate([np.zeros((take.size, 1)), K], axis=1)
+    cond = sv[take, 0] / sv[take, -1]
+    # 5. the controllers (Fig. 7), as realise_controller
+    at = [alive[m] for m in take]
+    Ky, Kz, Ki = K[:, 0], K[:, 1 : 1 + no], K[:, -1]
+    g = Go[at][:, :, 0]
+    Ac = np.zeros((take.size, no + 1, no + 1))
+    Ac[:, :no, :no] = Lo[at] + g[:, :, None] * Kz[:, None, :]
+    Ac[:, :no, no] = g * Ki[:, None]
+    Bcy = np.zeros((take.size, no + 1, 1))
+    Bcy[:, :no, 0] = g * Ky[:, None] - To[at][:, :, 0]
+    Bcy[:, no, 0] = -1.0
+    Bcu = np.zeros((take.size, no + 1, 1))
+    Bcu[:, :no, 0] = g
+    Bcr, Dcr = np.zeros((take.size, no + 1, 1)), np.zeros((take.size, 1, 1))
+    Bcr[:, no, 0] = 1.0
+    Cc, Dcy = K[:, None, 1:].copy(), K[:, :1, None].copy()
+    for t, m in enumerate(at):
+        ctl = Controller(Ac[t], Bcy[t], Bcr[t], Cc[t], Dcy[t], Dcr[t], name, Bcu[t])
+        sol = GainSolution(K[t], len(rows), int(rank[take[t]]), float(cond[t]), residual[t], (), n_gains)
+        out[index[m]] = (ctl, sol, banks[m])
+    return alone
+
+
 def esa_controller(
     assignments: Sequence[Assignment],
     blocks: Sequence[ObserverBlock],

@@ -52,10 +52,12 @@ from afm.model.plant import ModelSet, PlantModel
 from afm.synthesis.compensator import design_compensator
 from afm.synthesis.esa import (
     Assignment,
+    Candidate,
     GainSolution,
     ObserverBank,
     controller_poles,
     esa_design,
+    esa_designs,
 )
 from afm_shared.schemas import ComplexPole, ConstraintBlock, ControllerSpec, ModelRef, PoleSearch, slot_size
 
@@ -163,16 +165,19 @@ class FreeParameters:
         return x0
 
 
+def _candidate(blocks: list[Block], poles) -> Candidate:
+    """The assignments and observers of decoded poles (:func:`afm.synthesis.esa.esa_design`'s arguments)."""
+    return (
+        [Assignment(blk.model, p) for blk, (p, _) in zip(blocks, poles, strict=True)],
+        [(blk.model, o) for blk, (_, o) in zip(blocks, poles, strict=True)],
+    )
+
+
 def build_controller(
     blocks: list[Block], poles, name: str, direct_feedthrough: bool = True
 ) -> tuple[Controller, GainSolution, ObserverBank]:
     """Observers, gains and realisation for decoded poles (one candidate)."""
-    return esa_design(
-        [Assignment(blk.model, p) for blk, (p, _) in zip(blocks, poles, strict=True)],
-        [(blk.model, o) for blk, (_, o) in zip(blocks, poles, strict=True)],
-        name,
-        direct_feedthrough,
-    )
+    return esa_design(*_candidate(blocks, poles), name, direct_feedthrough)
 
 
 def compensator_is_stable(ctl: Controller, poles: tuple[float, float]) -> bool:
@@ -339,16 +344,25 @@ class Objective:
         return values
 
     def __call__(self, x, reject_above: float = math.inf) -> float:
-        try:
-            return self._score(x, reject_above)
-        except _Rejected as rejected:
-            return rejected.score
+        return self.scores([x], np.array([reject_above]))[0]
 
-    def _score(self, x, reject_above: float) -> float:
-        try:
-            ctl, sol, bank = self.design(x)
-        except (SpecError, np.linalg.LinAlgError, ValueError):
+    def scores(self, xs: list, reject_above: np.ndarray) -> list[float]:
+        """The score of each candidate ``xs[i]``, against ``reject_above[i]``: their controllers built
+        together (:func:`afm.synthesis.esa.esa_designs`, the same numbers as one by one), then each scored."""
+        candidates = [_candidate(self.blocks, self.free.decode(x)) for x in xs]
+        built = esa_designs(candidates, self.name, self.cspec.direct_feedthrough)
+        out = []
+        for design, bound in zip(built, reject_above, strict=True):
+            try:
+                out.append(self._score(design, bound))
+            except _Rejected as rejected:
+                out.append(rejected.score)
+        return out
+
+    def _score(self, design: tuple[Controller, GainSolution, ObserverBank] | Exception, reject_above: float) -> float:
+        if isinstance(design, Exception):  # invalid poles (DESIGN_ERRORS)
             return 1e4
+        ctl, sol, bank = design
         if not np.isfinite(sol.cond_scaled) or sol.cond_scaled > self.cspec.search.max_cond:
             return 1e3 + min(math.log10(sol.cond_scaled) if np.isfinite(sol.cond_scaled) else 99, 99)
         cp = controller_poles(bank, sol.K) if self.require_stable_controller else np.zeros(0)
@@ -467,8 +481,15 @@ _FORKED_OBJECTIVE: Objective | None = None
 Scorer = Callable[[list, np.ndarray], list[float]]
 
 
-def _score_in_fork(x, reject_above: float) -> float:
-    return _FORKED_OBJECTIVE(x, reject_above)
+def _score_all(obj, candidates: list, reject_above: np.ndarray) -> list:
+    """``obj``'s scores of ``candidates``: all at once when it can (:meth:`Objective.scores`), else one by one."""
+    if isinstance(obj, Objective):
+        return obj.scores(candidates, reject_above)
+    return [obj(x, r) for x, r in zip(candidates, reject_above, strict=True)]
+
+
+def _score_in_fork(candidates: list, reject_above: np.ndarray) -> list:
+    return _score_all(_FORKED_OBJECTIVE, candidates, reject_above)
 
 
 @contextlib.contextmanager
@@ -490,7 +511,7 @@ def scoring_map(obj: Callable[[np.ndarray, float], float], workers: int) -> Iter
     """
     global _FORKED_OBJECTIVE
     if workers <= 1 or not can_fork():
-        yield lambda candidates, reject_above: [obj(x, r) for x, r in zip(candidates, reject_above, strict=True)]
+        yield lambda candidates, reject_above: _score_all(obj, candidates, reject_above)
         return
     _FORKED_OBJECTIVE = obj  # inherited by the forked workers; nothing of it is sent to them
     pool = ProcessPoolExecutor(
@@ -501,7 +522,9 @@ def scoring_map(obj: Callable[[np.ndarray, float], float], workers: int) -> Iter
         try:
             # a few chunks per worker: candidates rejected early cost a tenth of those analysed on every model
             chunk = max(1, len(candidates) // (4 * workers))
-            return list(pool.map(_score_in_fork, candidates, reject_above, chunksize=chunk))
+            parts = [pool.submit(_score_in_fork, candidates[k : k + chunk], reject_above[k : k + chunk])
+                     for k in range(0, len(candidates), chunk)]  # fmt: skip
+            return [score for part in parts for score in part.result()]
         except BrokenProcessPool as exc:
             raise ended_abruptly("a process scoring the search's candidates") from exc
 

@@ -211,8 +211,7 @@ def test_candidates_designed_together_are_those_designed_alone_to_the_last_bit(g
     together = esa_designs(candidates, "c", direct_feedthrough)
     monkeypatch.undo()
     alone = [_designed_alone(c, direct_feedthrough) for c in candidates]
-    # the 24 of the two structures designed together; alone: the singular system with the observer pole of its
-    # structure, the constraints more than gains and the one dropped (those refused before any solve: not at all)
-    assert len(by_itself) == 4
+    # the 24 of the two structures designed together, the 6 others alone (where the error met first is named)
+    assert len(by_itself) == 6
     assert all(_same_design(a, b) for a, b in zip(together, alone, strict=True))
     assert sum(isinstance(a, Exception) for a in alone) == 5 and alone[5][1].dropped  # each path was taken

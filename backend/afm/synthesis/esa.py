@@ -539,12 +539,13 @@ def esa_designs(
     """
     out: list = [None] * len(candidates)
     together: dict[tuple, list[tuple[int, list, list]]] = {}
+    alone: list[int] = []
     for i, (assignments, observers) in enumerate(candidates):
-        try:
-            designs = [(model, _observer_poles(model, poles)) for model, poles in observers]
+        try:  # the poles' own checks; those against each other: _design_together, for all at once
+            designs = [(model, [_as_pole(p) for p in poles]) for model, poles in observers]
             lams = [_assigned_poles(a.poles) for a in assignments]
-        except DESIGN_ERRORS as exc:
-            out[i] = exc
+        except DESIGN_ERRORS:
+            alone.append(i)  # esa_design raises the error it meets first
             continue
         structure = (
             tuple((id(model), tuple(p.imag != 0 for p in ps)) for model, ps in designs),
@@ -552,13 +553,21 @@ def esa_designs(
         )
         together.setdefault(structure, []).append((i, designs, lams))
     for members in together.values():
-        alone = _design_together(candidates, members, name, direct_feedthrough, out)
-        for i in alone:
-            try:
-                out[i] = esa_design(*candidates[i], name, direct_feedthrough)
-            except DESIGN_ERRORS as exc:
-                out[i] = exc
+        alone += _design_together(candidates, members, name, direct_feedthrough, out)
+    for i in alone:
+        try:
+            out[i] = esa_design(*candidates[i], name, direct_feedthrough)
+        except DESIGN_ERRORS as exc:
+            out[i] = exc
     return out
+
+
+def _maybe_near(p: np.ndarray, o: np.ndarray) -> np.ndarray:
+    """Per candidate (the first axis): whether a pole of ``p`` may be :func:`_near_any` the pole of ``o`` paired
+    with it (the two broadcast together). Within twice the tolerance: a sure "no" otherwise, however numpy rounds."""
+    tol = 2.0 * _POLE_TOL * np.maximum(np.maximum(1.0, np.abs(p)), np.abs(o))
+    near = (np.abs(o - p) <= tol) | (np.abs(o - np.conj(p)) <= tol)
+    return near.reshape(len(near), -1).any(axis=1)
 
 
 def _design_together(
@@ -573,9 +582,32 @@ def _design_together(
     systems += [(a.model.A, a.model.B[:, 0]) for a, ls in zip(assignments, lams, strict=True) for _ in ls]
     if not blocks or not all(lams) or len({M.shape for M, _ in systems}) > 1:
         return index  # esa_design's own paths (no observer, no pole to assign, models of different orders)
+    # 0. no pole equal to another it must differ from (:func:`_observer_poles`, :func:`_constraint_columns`):
+    # those that may be go alone, where the one found first is named
+    shifts = np.array([[p for _, ps in d for p in ps] + [lam for ls in lm for lam in ls] for _, d, lm in members])
+    n_obs = sum(k for _, k, _ in blocks)
+    flagged = _maybe_near(shifts[:, n_obs:, None], shifts[:, None, :n_obs])
+    start = 0
+    for model, k, _ in blocks:
+        ps = shifts[:, start : start + k]
+        first, second = np.triu_indices(k, 1)
+        flagged |= _maybe_near(ps[:, first], ps[:, second]) | _maybe_near(ps[:, :, None], model.poles()[None, None, :])
+        start += k
+    checked = [mb for mb, f in zip(members, flagged, strict=True) if not f]
+    alone = [i for i, f in zip(index, flagged, strict=True) if f]
+    if not checked:
+        return alone
+    designed = _design_checked(candidates, checked, shifts[~flagged], blocks, systems, name, direct_feedthrough, out)
+    return alone + designed
+
+
+def _design_checked(candidates, members, shifts, blocks, systems, name, direct_feedthrough, out) -> list[int]:
+    """:func:`_design_together` of the candidates whose poles are all told apart."""
+    index = [i for i, _, _ in members]
+    _, _, lams = members[0]
+    assignments = candidates[index[0]][0]
     n, c = systems[0][0].shape[0], len(members)
     # 1. the rows of every observer and the admissible vectors of every assignment: one stacked solve
-    shifts = np.array([[p for _, ps in d for p in ps] + [lam for ls in lm for lam in ls] for _, d, lm in members])
     stack = shifts[:, :, None, None] * np.eye(n) - np.array([M for M, _ in systems])
     rhs = np.empty((c, len(systems), n, 1), dtype=complex)
     rhs[..., 0] = np.array([b for _, b in systems])
@@ -609,28 +641,18 @@ def _design_together(
                 for (model, _, _, U, L, T, G), ps in zip(parts, observed, strict=True)]  # fmt: skip
         banks.append(ObserverBank(tuple(of_m), Lo[m], To[m], Go[m]))
     # 3. the constraint columns w = [C nu; gamma; xi] of every assigned pole (eq. 14)
-    alive = []
-    for m, (i, _, lm) in enumerate(members):
-        poles = banks[m].poles()
-        near = next((lam for ls in lm for lam in ls if _near_any(lam, poles)), None)
-        if near is None:
-            alive.append(m)
-        else:
-            out[i] = SpecError(f"assigned pole {near.real:g}{near.imag:+g}j equals an observer pole")
-    if not alive:
-        return []
-    lam, nus = shifts[alive, start:], x[alive, start:]
-    w = np.empty((len(alive), lam.shape[1], no + 2), dtype=complex)
+    lam, nus = shifts[:, start:], x[:, start:]
+    w = np.empty((c, lam.shape[1], no + 2), dtype=complex)
     # C nu: a dot product per pole, as alone (a product of stacks may sum in another order)
     outputs = [model.C[0] for a, ls in zip(assignments, lams, strict=True) for model in [a.model] * len(ls)]
     w[:, :, 0] = [[cy @ nu for cy, nu in zip(outputs, nm, strict=True)] for nm in nus]
-    stack = lam[:, :, None, None] * np.eye(no) - Lo[alive][:, None]
-    rhs = Go[alive][:, None, :, 0] - To[alive][:, None, :, 0] * w[:, :, :1]
+    stack = lam[:, :, None, None] * np.eye(no) - Lo[:, None]
+    rhs = Go[:, None, :, 0] - To[:, None, :, 0] * w[:, :, :1]
     try:
         gammas = np.linalg.solve(stack.reshape(-1, no, no), rhs.reshape(-1, no, 1))
     except np.linalg.LinAlgError:
-        return [index[m] for m in alive]
-    w[:, :, 1 : no + 1] = gammas.reshape(len(alive), -1, no)
+        return index
+    w[:, :, 1 : no + 1] = gammas.reshape(c, -1, no)
     w[:, :, no + 1] = -w[:, :, 0] / lam
     # 4. the gains: K W = Omega (eq. 15), W equilibrated; its SVD for the rank and the condition number
     rows, omega = [], []
@@ -650,11 +672,11 @@ def _design_together(
     try:
         sv = np.linalg.svd(Ws, compute_uv=False)
     except np.linalg.LinAlgError:
-        return [index[m] for m in alive]
+        return index
     rank = np.sum(sv > sv[:, :1] * 1e-12, axis=1)
     # together: every constraint kept (none quasi-similar to an earlier one), as many as gains, independent
     square = ~np.tril(similar, -1).any(axis=(1, 2)) & (rank == n_gains) & (n_cols == n_gains)
-    alone = [index[alive[m]] for m in np.flatnonzero(~square)]
+    alone = [index[m] for m in np.flatnonzero(~square)]
     take = np.flatnonzero(square)
     if not take.size:
         return alone
@@ -662,7 +684,7 @@ def _design_together(
     try:
         Ks = np.linalg.solve(Ws[take].transpose(0, 2, 1), ok[..., None])[..., 0]
     except np.linalg.LinAlgError:
-        return alone + [index[alive[m]] for m in take]
+        return alone + [index[m] for m in take]
     K = Ks * r[take]
     every = list(range(n_cols))
     residual = [float(np.abs(K[t] @ W[m][:, every] - np.array(omega)).max()) for t, m in enumerate(take)]
@@ -670,7 +692,7 @@ def _design_together(
         K = np.concatenate([np.zeros((take.size, 1)), K], axis=1)
     cond = sv[take, 0] / sv[take, -1]
     # 5. the controllers (Fig. 7), as realise_controller
-    at = [alive[m] for m in take]
+    at = take
     Ky, Kz, Ki = K[:, 0], K[:, 1 : 1 + no], K[:, -1]
     g = Go[at][:, :, 0]
     Ac = np.zeros((take.size, no + 1, no + 1))

@@ -28,6 +28,7 @@ _EXPORTS = {
     "ObserverBlock": "esa",
     "esa_controller": "esa",
     "esa_design": "esa",
+    "esa_designs": "esa",
     "modal_observer": "esa",
     "solve_gains": "esa",
     "hinf_controller": "hinf",

@@ -601,8 +601,17 @@ def _design_together(
     return alone + designed
 
 
-def _design_checked(candidates, members, shifts, blocks, systems, name, direct_feedthrough, out) -> list[int]:
-    """:func:`_design_together` of the candidates whose poles are all told apart."""
+def _design_checked(
+    candidates: Sequence[Candidate],
+    members: list[tuple[int, list, list]],
+    shifts: np.ndarray,
+    blocks: list,
+    systems: list,
+    name: str,
+    direct_feedthrough: bool,
+    out: list,
+) -> list[int]:
+    """:func:`_design_together` of the candidates whose poles are all told apart (``shifts``: theirs, a row each)."""
     index = [i for i, _, _ in members]
     _, _, lams = members[0]
     assignments = candidates[index[0]][0]
@@ -680,33 +689,33 @@ def _design_checked(candidates, members, shifts, blocks, systems, name, direct_f
     take = np.flatnonzero(square)
     if not take.size:
         return alone
-    ok = np.array(omega) * col[take]
+    omega = np.array(omega)
+    ok = omega * col[take]
     try:
         Ks = np.linalg.solve(Ws[take].transpose(0, 2, 1), ok[..., None])[..., 0]
     except np.linalg.LinAlgError:
         return alone + [index[m] for m in take]
     K = Ks * r[take]
     every = list(range(n_cols))
-    residual = [float(np.abs(K[t] @ W[m][:, every] - np.array(omega)).max()) for t, m in enumerate(take)]
+    residual = [float(np.abs(K[t] @ W[m][:, every] - omega).max()) for t, m in enumerate(take)]
     if not direct_feedthrough:
         K = np.concatenate([np.zeros((take.size, 1)), K], axis=1)
-    cond = sv[take, 0] / sv[take, -1]
+    cond = sv[take, 0] / sv[take, -1]  # full rank: sv[-1] > 0
     # 5. the controllers (Fig. 7), as realise_controller
-    at = take
     Ky, Kz, Ki = K[:, 0], K[:, 1 : 1 + no], K[:, -1]
-    g = Go[at][:, :, 0]
+    g = Go[take][:, :, 0]
     Ac = np.zeros((take.size, no + 1, no + 1))
-    Ac[:, :no, :no] = Lo[at] + g[:, :, None] * Kz[:, None, :]
+    Ac[:, :no, :no] = Lo[take] + g[:, :, None] * Kz[:, None, :]
     Ac[:, :no, no] = g * Ki[:, None]
     Bcy = np.zeros((take.size, no + 1, 1))
-    Bcy[:, :no, 0] = g * Ky[:, None] - To[at][:, :, 0]
+    Bcy[:, :no, 0] = g * Ky[:, None] - To[take][:, :, 0]
     Bcy[:, no, 0] = -1.0
     Bcu = np.zeros((take.size, no + 1, 1))
     Bcu[:, :no, 0] = g
     Bcr, Dcr = np.zeros((take.size, no + 1, 1)), np.zeros((take.size, 1, 1))
     Bcr[:, no, 0] = 1.0
     Cc, Dcy = K[:, None, 1:].copy(), K[:, :1, None].copy()
-    for t, m in enumerate(at):
+    for t, m in enumerate(take):
         ctl = Controller(Ac[t], Bcy[t], Bcr[t], Cc[t], Dcy[t], Dcr[t], name, Bcu[t])
         sol = GainSolution(K[t], len(rows), int(rank[take[t]]), float(cond[t]), residual[t], (), n_gains)
         out[index[m]] = (ctl, sol, banks[m])

@@ -273,6 +273,9 @@ class Objective:
     first takes the models that were the worst most often. The lower bound returned then loses the
     comparison as the full score would. The search so takes the same
     path and makes the same design, and only the candidates it may keep are checked on every loop.
+
+    :meth:`scores` scores a generation (or a scoring worker's share of it): its candidates'
+    controllers built together (:func:`afm.synthesis.esa.esa_designs`), then each one scored.
     """
 
     def __init__(
@@ -497,7 +500,8 @@ def scoring_map(obj: Callable[[np.ndarray, float], float], workers: int) -> Iter
     """What scores a generation of candidates: ``workers`` forked processes, or this process.
 
     The processes are forked once per search with the objective already in their memory, and each
-    generation sends them only the candidates' vectors and the scores they must beat. scipy's own
+    generation sends them only the candidates' vectors and the scores they must beat, a few chunks
+    per process (:meth:`Objective.scores` builds a chunk's controllers together). scipy's own
     ``workers=N`` pickles the objective (its models and prepared implemented loops, some 200 kB)
     with every chunk of every generation and rebuilds it in the worker, which costs the search a
     good part of the second core's gain (README, Benchmarks). A candidate's score is computed by

@@ -56,7 +56,7 @@ def _per_candidate(label, fn):
 
 
 def main() -> None:
-    for name in ("controller_poles", "compensator_is_stable", "stack_closed_loops", "check_specs"):
+    for name in ("controllers_poles", "compensators_are_stable", "stack_closed_loops", "check_specs"):
         setattr(rb, name, _timed(name, getattr(rb, name)))
     # a candidate's steps, by the models analysed: all of them, or the first robustify.STEP_SCREEN and then the others
     rb.step_analysis = _timed_by_result(lambda an: f"step_analysis on {an.n_models} model(s)", rb.step_analysis)

@@ -18,6 +18,7 @@ does not depend on the plant uncertainty, so one assignment is exact.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,6 +47,17 @@ class Compensator:
         return A
 
 
+def _checked_poles(poles) -> list[float]:
+    ps = [float(p) for p in poles]
+    if len(ps) != 2:
+        raise SpecError("a compensator assigns exactly two poles")
+    if any(not np.isfinite(p) or p >= 0 for p in ps):
+        raise SpecError(f"compensator poles must be finite and negative, got {ps}")
+    if abs(ps[0] - ps[1]) <= 1e-9 * abs(ps[0]):
+        raise SpecError("compensator poles must be distinct")
+    return ps
+
+
 def design_compensator(ctl: Controller, poles=(-5.0e4, -4.0e4), *, name: str = "Cp", drives: str = "") -> Compensator:
     """Assign two real poles to model (23) of ``ctl`` closed by a PI compensator.
 
@@ -70,13 +82,7 @@ def design_compensator(ctl: Controller, poles=(-5.0e4, -4.0e4), *, name: str = "
     >>> np.sort(np.linalg.eigvals(cp.tracking_loop(c)).real)[:2].round(3)
     array([-50000., -40000.])
     """
-    ps = [float(p) for p in poles]
-    if len(ps) != 2:
-        raise SpecError("a compensator assigns exactly two poles")
-    if any(not np.isfinite(p) or p >= 0 for p in ps):
-        raise SpecError(f"compensator poles must be finite and negative, got {ps}")
-    if abs(ps[0] - ps[1]) <= 1e-9 * abs(ps[0]):
-        raise SpecError("compensator poles must be distinct")
+    ps = _checked_poles(poles)
     n = ctl.order
     W = np.zeros((2, 2))
     for j, lam in enumerate(ps):
@@ -91,3 +97,54 @@ def design_compensator(ctl: Controller, poles=(-5.0e4, -4.0e4), *, name: str = "
     except np.linalg.LinAlgError:
         raise SpecError("compensator assignment is singular for these poles") from None
     return Compensator(name, drives, float(ky), float(ki), tuple(ps))
+
+
+def tracking_loops(ctls: Sequence[Controller], poles=(-5.0e4, -4.0e4)) -> list[np.ndarray | None]:
+    """The tracking loop of each controller's compensator: :meth:`Compensator.tracking_loop` of
+    :func:`design_compensator` ``(ctl, poles)``, or None where that raises :class:`SpecError`.
+
+    The same numbers, those of the controllers of one order computed together (each step one call on
+    their stack: element by element as alone, LAPACK's solves on each matrix as alone, the dot products
+    one per pole): a design's search checks some 2,800 candidates' compensators.
+    """
+    out: list[np.ndarray | None] = [None] * len(ctls)
+    try:
+        ps = _checked_poles(poles)
+    except SpecError:
+        return out
+    lam = np.array(ps)
+    by_order: dict[int, list[int]] = {}
+    for k, ctl in enumerate(ctls):
+        by_order.setdefault(ctl.order, []).append(k)
+    for n, ks in by_order.items():
+        Ac, Bcr = np.array([ctls[k].Ac for k in ks]), np.array([ctls[k].Bcr for k in ks])
+        Cc = np.array([ctls[k].Cc for k in ks])
+        try:
+            nu = np.linalg.solve(lam[:, None, None] * np.eye(n) - Ac[:, None], Bcr[:, None].repeat(2, axis=1))
+        except np.linalg.LinAlgError:  # a pole of a controller: each designed alone
+            for k in ks:
+                out[k] = _tracking_loop(ctls[k], ps)
+            continue
+        u_self = np.array([[cc[0] @ v[:, 0] for v in nus] for cc, nus in zip(Cc, nu, strict=True)])
+        W = np.empty((len(ks), 2, 2))
+        W[:, 0], W[:, 1] = u_self, -u_self / lam
+        try:
+            gains = np.linalg.solve(W.transpose(0, 2, 1), np.ones((len(ks), 2, 1)))[..., 0]
+        except np.linalg.LinAlgError:
+            for k in ks:
+                out[k] = _tracking_loop(ctls[k], ps)
+            continue
+        A = np.zeros((len(ks), n + 1, n + 1))
+        A[:, :n, :n] = Ac + (gains[:, 0, None, None] * Bcr) @ Cc
+        A[:, :n, n] = gains[:, 1, None] * Bcr[:, :, 0]
+        A[:, n, :n] = -Cc[:, 0]
+        for k, a in zip(ks, A, strict=True):
+            out[k] = a
+    return out
+
+
+def _tracking_loop(ctl: Controller, poles: list[float]) -> np.ndarray | None:
+    try:
+        return design_compensator(ctl, poles).tracking_loop(ctl)
+    except SpecError:
+        return None

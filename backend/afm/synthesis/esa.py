@@ -447,10 +447,28 @@ def realise_controller(K: np.ndarray, bank: ObserverBank, name: str = "controlle
 
 def controller_poles(bank: ObserverBank, K: np.ndarray) -> np.ndarray:
     """Poles of the controller itself except its integrator: eig(Lo + G Kz)."""
-    no = bank.n_states
-    if not no:
+    if not bank.n_states:
         return np.zeros(0, dtype=complex)
-    return np.linalg.eigvals(bank.Lo + np.outer(bank.G[:, 0], np.asarray(K).ravel()[1 : 1 + no]))
+    return np.linalg.eigvals(_observer_dynamics(bank, K))
+
+
+def controllers_poles(designs: Sequence[tuple[ObserverBank, np.ndarray]]) -> list[np.ndarray]:
+    """:func:`controller_poles` of each ``(bank, K)``, those of one order in one call (LAPACK's eigenvalues
+    of each matrix of a stack as alone: the same numbers)."""
+    out = [np.zeros(0, dtype=complex)] * len(designs)
+    by_order: dict[int, list[int]] = {}
+    for k, (bank, _) in enumerate(designs):
+        if bank.n_states:
+            by_order.setdefault(bank.n_states, []).append(k)
+    for ks in by_order.values():
+        poles = np.linalg.eigvals(np.array([_observer_dynamics(*designs[k]) for k in ks]))
+        for k, p in zip(ks, poles, strict=True):
+            out[k] = p
+    return out
+
+
+def _observer_dynamics(bank: ObserverBank, K: np.ndarray) -> np.ndarray:
+    return bank.Lo + np.outer(bank.G[:, 0], np.asarray(K).ravel()[1 : 1 + bank.n_states])
 
 
 def esa_design(

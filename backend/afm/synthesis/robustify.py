@@ -49,13 +49,13 @@ from afm.children import Progress, can_fork, die_with_parent, ended_abruptly
 from afm.errors import SpecError
 from afm.model.controller import Controller
 from afm.model.plant import ModelSet, PlantModel
-from afm.synthesis.compensator import design_compensator
+from afm.synthesis.compensator import tracking_loops
 from afm.synthesis.esa import (
     Assignment,
     Candidate,
     GainSolution,
     ObserverBank,
-    controller_poles,
+    controllers_poles,
     esa_design,
     esa_designs,
 )
@@ -182,11 +182,22 @@ def build_controller(
 
 def compensator_is_stable(ctl: Controller, poles: tuple[float, float]) -> bool:
     """Whether the bumpless compensator of this controller has a stable tracking loop."""
-    try:
-        cp = design_compensator(ctl, poles)
-    except SpecError:
-        return False
-    return bool(np.linalg.eigvals(cp.tracking_loop(ctl)).real.max() < 0)
+    return compensators_are_stable([ctl], poles)[0]
+
+
+def compensators_are_stable(ctls: list[Controller], poles: tuple[float, float]) -> list[bool]:
+    """:func:`compensator_is_stable` of each controller, the loops of one order in one call of each kind."""
+    loops = tracking_loops(ctls, poles)
+    out = [False] * len(ctls)
+    by_shape: dict[tuple, list[int]] = {}
+    for k, loop in enumerate(loops):
+        if loop is not None:
+            by_shape.setdefault(loop.shape, []).append(k)
+    for ks in by_shape.values():
+        abscissa = np.linalg.eigvals(np.array([loops[k] for k in ks])).real.max(axis=1)
+        for k, a in zip(ks, abscissa, strict=True):
+            out[k] = bool(a < 0)
+    return out
 
 
 def corner_indices(models: ModelSet) -> list[int]:
@@ -354,25 +365,43 @@ class Objective:
         together (:func:`afm.synthesis.esa.esa_designs`, the same numbers as one by one), then each scored."""
         candidates = [_candidate(self.blocks, self.free.decode(x)) for x in xs]
         built = esa_designs(candidates, self.name, self.cspec.direct_feedthrough)
-        out = []
-        for design, bound in zip(built, reject_above, strict=True):
-            try:
-                out.append(self._score(design, bound))
-            except _Rejected as rejected:
-                out.append(rejected.score)
+        out = self._controller_scores(built)
+        for k, (design, bound) in enumerate(zip(built, reject_above, strict=True)):
+            if out[k] is None:
+                try:
+                    out[k] = self._loop_score(design[0], design[1], bound)
+                except _Rejected as rejected:
+                    out[k] = rejected.score
         return out
 
-    def _score(self, design: tuple[Controller, GainSolution, ObserverBank] | Exception, reject_above: float) -> float:
-        if isinstance(design, Exception):  # invalid poles (DESIGN_ERRORS)
-            return 1e4
-        ctl, sol, bank = design
-        if not np.isfinite(sol.cond_scaled) or sol.cond_scaled > self.cspec.search.max_cond:
-            return 1e3 + min(math.log10(sol.cond_scaled) if np.isfinite(sol.cond_scaled) else 99, 99)
-        cp = controller_poles(bank, sol.K) if self.require_stable_controller else np.zeros(0)
-        if cp.size and cp.real.max() > 0:
-            return 1e2 + min(cp.real.max(), 1e6) / 1e6
-        if self.compensator_poles is not None and not compensator_is_stable(ctl, self.compensator_poles):
-            return 50.0
+    def _controller_scores(self, built: list) -> list[float | None]:
+        """The score of each candidate that fails as a controller, before any loop (None for the others): its
+        poles invalid, its gain solve ill-conditioned, the controller or its compensator unstable; each of
+        these checks on all the candidates still in at once."""
+        out: list[float | None] = [None] * len(built)
+        on = []
+        for k, design in enumerate(built):
+            if isinstance(design, Exception):  # invalid poles (DESIGN_ERRORS)
+                out[k] = 1e4
+            elif not np.isfinite(cond := design[1].cond_scaled) or cond > self.cspec.search.max_cond:
+                out[k] = 1e3 + min(math.log10(cond) if np.isfinite(cond) else 99, 99)
+            else:
+                on.append(k)
+        if self.require_stable_controller:
+            poles = controllers_poles([(built[k][2], built[k][1].K) for k in on])
+            for k, cp in zip(on, poles, strict=True):
+                if cp.size and cp.real.max() > 0:
+                    out[k] = 1e2 + min(cp.real.max(), 1e6) / 1e6
+            on = [k for k in on if out[k] is None]
+        if self.compensator_poles is not None:
+            stable = compensators_are_stable([built[k][0] for k in on], self.compensator_poles)
+            for k, ok in zip(on, stable, strict=True):
+                if not ok:
+                    out[k] = 50.0
+        return out
+
+    def _loop_score(self, ctl: Controller, sol: GainSolution, reject_above: float) -> float:
+        """The score of a candidate that passed :meth:`_controller_scores`: its loops' stability, then its steps."""
         if self.corners is not None:
             mr = self._screen("corners", _CORNERS, stack_closed_loops(self.corners, ctl).A, reject_above)
             if mr.max() >= 0:

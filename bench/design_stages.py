@@ -59,7 +59,7 @@ def main() -> None:
     for name in ("controllers_poles", "compensators_are_stable", "stack_closed_loops", "check_specs"):
         setattr(rb, name, _timed(name, getattr(rb, name)))
     # a candidate's steps, by the models analysed: all of them, or the first robustify.STEP_SCREEN and then the others
-    rb.step_analysis = _timed_by_result(lambda an: f"step_analysis on {an.n_models} model(s)", rb.step_analysis)
+    rb.step_analysis = _timed_by_result(lambda an: f"step_analysis of {an.n_models} loop(s)", rb.step_analysis)
     # a stability check of a candidate, stopped early or not (Objective._screen), by its stage and loops
     rb.Objective._screen = _timed(lambda self, key, stage, loops, *a: f"stability check: {key}, {len(loops)} loops",
                                   rb.Objective._screen)  # fmt: skip

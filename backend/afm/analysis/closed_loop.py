@@ -25,6 +25,9 @@ class ClosedLoopStack:
     Cu: np.ndarray
     Du: np.ndarray
 
+    #: the arrays, a row per loop
+    FIELDS = ("A", "B", "Cy", "Cu", "Du")
+
     @property
     def n_models(self) -> int:
         return self.A.shape[0]

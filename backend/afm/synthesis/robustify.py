@@ -41,7 +41,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.optimize
 
-from afm.analysis.closed_loop import stack_closed_loops
+from afm.analysis.closed_loop import ClosedLoopStack, stack_closed_loops
 from afm.analysis.implementation import ImplementedLoops, implemented_loop_radius
 from afm.analysis.specs import check_specs, worst_model
 from afm.analysis.step import StepAnalysis, step_analysis
@@ -366,10 +366,11 @@ class Objective:
         candidates = [_candidate(self.blocks, self.free.decode(x)) for x in xs]
         built = esa_designs(candidates, self.name, self.cspec.direct_feedthrough)
         out = self._controller_scores(built)
+        steps = self._steps_together(built, [k for k, score in enumerate(out) if score is None])
         for k, (design, bound) in enumerate(zip(built, reject_above, strict=True)):
             if out[k] is None:
                 try:
-                    out[k] = self._loop_score(design[0], design[1], bound)
+                    out[k] = self._loop_score(design[0], design[1], bound, steps.get(k))
                 except _Rejected as rejected:
                     out[k] = rejected.score
         return out
@@ -400,7 +401,7 @@ class Objective:
                     out[k] = 50.0
         return out
 
-    def _loop_score(self, ctl: Controller, sol: GainSolution, reject_above: float) -> float:
+    def _loop_score(self, ctl: Controller, sol: GainSolution, reject_above: float, steps: tuple | None) -> float:
         """The score of a candidate that passed :meth:`_controller_scores`: its loops' stability, then its steps."""
         if self.corners is not None:
             mr = self._screen("corners", _CORNERS, stack_closed_loops(self.corners, ctl).A, reject_above)
@@ -429,29 +430,22 @@ class Objective:
                                     self.margin_implemented.matrices(ctl), within) >= 1.0  # fmt: skip
             if bad.any():
                 return 3.0 + float(np.mean(bad))
-        return self._step_score(ctl, 0.005 * math.log10(max(sol.cond_scaled, 1.0)), reject_above)
+        return self._step_score(ctl, 0.005 * math.log10(max(sol.cond_scaled, 1.0)), reject_above, steps)
 
-    def _step_score(self, ctl: Controller, cond_term: float, reject_above: float) -> float:
+    def _step_score(
+        self, ctl: Controller, cond_term: float, reject_above: float, analysed: tuple | None = None
+    ) -> float:
         """The score of the steps on every model: 10 + the fraction of loops unstable, else the specs' worst
         ratio + ``cond_term``. The :data:`STEP_SCREEN` models that were the worst most often are analysed
         first, and :class:`_Rejected` ends it if they score above ``reject_above`` already (a model's step
-        metrics do not depend on the others analysed with it)."""
-        spec = self.cspec.specs
-        stack = stack_closed_loops(self.models, ctl)
-        n = stack.n_models
+        metrics do not depend on the others analysed with it). ``analysed``: the steps on every model
+        analysed already (:meth:`_steps_together`)."""
+        n = len(self.models)
         worst = self._fails.setdefault("steps", np.zeros(n, dtype=int))
+        stack = stack_closed_loops(self.models, ctl) if analysed is None else None
 
         def analyse(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            an = step_analysis(
-                None,
-                None,
-                horizon_s=HORIZON_FACTOR * spec.settling_time_max_s,
-                n_steps=self.n_steps,
-                step_m=spec.step_m,
-                band=spec.settling_band,
-                stack=stack if rows.size == n else stack.subset(rows),
-            )
-            return an.stable, check_specs(an, spec).score
+            return self._steps(stack if rows.size == n else stack.subset(rows))
 
         stable, score = np.empty(n, dtype=bool), np.empty(n)
         if reject_above < math.inf and n > STEP_SCREEN:
@@ -468,12 +462,47 @@ class Objective:
                 raise _Rejected(least)
             stable[rest], score[rest] = analyse(rest)
         else:
-            stable[:], score[:] = analyse(np.arange(n))
+            stable[:], score[:] = analysed if analysed is not None else analyse(np.arange(n))
         if not stable.all():
             worst[~stable] += 1
             return 10.0 + float(np.mean(~stable))
         worst[score.argmax()] += 1
         return float(score.max()) + cond_term
+
+    def _steps(self, stack: ClosedLoopStack) -> tuple[np.ndarray, np.ndarray]:
+        """Whether each loop of ``stack`` is stable, and its steps' score against the specs."""
+        spec = self.cspec.specs
+        an = step_analysis(
+            None,
+            None,
+            horizon_s=HORIZON_FACTOR * spec.settling_time_max_s,
+            n_steps=self.n_steps,
+            step_m=spec.step_m,
+            band=spec.settling_band,
+            stack=stack,
+        )
+        return an.stable, check_specs(an, spec).score
+
+    def _steps_together(self, built: list, on: list[int]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """The steps of candidates ``on`` on every model, when nothing but their steps is left to score them
+        (no stability stage, all models analysed): one analysis of their loops stacked, per order."""
+        if self.corners is not None or self.implemented is not None or self.margin_models is not None:
+            return {}
+        if len(self.models) > STEP_SCREEN:
+            return {}
+        stacks = {k: stack_closed_loops(self.models, built[k][0]) for k in on}
+        by_shape: dict[tuple, list[int]] = {}
+        for k, stack in stacks.items():
+            by_shape.setdefault(stack.A.shape, []).append(k)
+        out, n = {}, len(self.models)
+        for ks in by_shape.values():
+            parts = [stacks[k] for k in ks]
+            stable, score = self._steps(
+                ClosedLoopStack(*(np.concatenate([getattr(p, f) for p in parts]) for f in ClosedLoopStack.FIELDS))
+            )
+            for j, k in enumerate(ks):
+                out[k] = (stable[j * n : (j + 1) * n], score[j * n : (j + 1) * n])
+        return out
 
 
 @dataclass

@@ -9,7 +9,8 @@ import sys
 import numpy as np
 import pytest
 
-from afm.design import default_design_path, load_design, load_preset
+from afm.design import default_design_path, load_design, load_preset, run_design
+from afm.design.document import dumps_design
 from afm.design.spec import on_actuator_file
 from afm.model.actuator import default_actuator_path
 from afm_shared.schemas import DesignSpec
@@ -166,7 +167,7 @@ def test_a_spec_on_another_actuator_is_named_after_it(tmp_path):
 
 def test_the_design_does_not_depend_on_how_many_processes_score_its_candidates(tmp_path):
     # two iterations: the second, robustified one scores on the corners, as implemented and on the margin models;
-    # the H-infinity baseline, made after both syntheses in one process and beside c2's with more
+    # the H-infinity baseline, made after both syntheses in one process and beside the other search with more
     (tmp_path / "small.json").write_text(json.dumps(small_spec(maxiter=3, max_iterations=2, hinf=True)))
     docs = []
     for workers in (1, 2, 3):  # 2 and 3: c2 synthesised beside c1, scoring its own candidates or not
@@ -176,6 +177,19 @@ def test_the_design_does_not_depend_on_how_many_processes_score_its_candidates(t
         docs.append(out.read_bytes())
     assert json.loads(docs[0])["hinf"]["order"] > 0
     assert docs[0] == docs[1] == docs[2]
+
+
+@pytest.mark.parametrize("longer", ["c1", "c2"])
+def test_the_baseline_is_the_same_whichever_process_makes_it(longer):
+    # the process whose search ends first makes the H-infinity baseline: here most likely c2's process when c1
+    # searches longer, this one when c2 does (what holds either way is asserted: the same document)
+    spec = small_spec(maxiter=1, max_iterations=2, hinf=True)
+    spec[longer]["search"].update(maxiter=6, popsize=8)
+    spec = DesignSpec.model_validate(spec)
+    messages = []
+    beside = run_design(spec, workers=2, progress=lambda fraction, message: messages.append(message))
+    assert dumps_design(beside.to_document()) == dumps_design(run_design(spec, workers=1).to_document())
+    assert sum("H-infinity baseline, beside the synthesis of" in m for m in messages) == 1
 
 
 def test_a_malformed_design_file_is_refused(tmp_path):

@@ -10,6 +10,8 @@ the :class:`DesignDocument` (SI units, JSON-ready).
 from __future__ import annotations
 
 import dataclasses
+import importlib
+import multiprocessing
 
 import numpy as np
 
@@ -386,8 +388,8 @@ def run_design(spec: DesignSpec, *, workers: int = 1, progress: Progress | None 
     workers : int
         Processes scoring the pole searches' candidates, forked from this one
         (:func:`afm.synthesis.robustify.scoring_map`); with two or more, c2 is synthesised
-        in a forked process beside c1 and they share them, and this process makes the
-        H-infinity baseline once c1 is done, while c2's may still search. The result does not
+        in a forked process beside c1 and they share them, and the process whose search ends
+        first makes the H-infinity baseline while the other's goes on. The result does not
         depend on it.
     progress : callable(fraction, message), optional
 
@@ -439,18 +441,27 @@ def run_design(spec: DesignSpec, *, workers: int = 1, progress: Progress | None 
     if workers >= 2 and can_fork():
         # c1 and c2 are independent until the compensators: c2 is synthesised in a forked process beside
         # this one, the scoring processes shared between them. A search's generation waits for its slowest
-        # candidate; two searches side by side fill each other's waits (README, Benchmarks)
+        # candidate; two searches side by side fill each other's waits (README, Benchmarks). The baseline
+        # needs neither controller: the process whose search ends first makes it, while the other's goes on
         both = _BothProgress(progress, spans)
-        with forked_call(
-            lambda report: synthesis("c2", workers // 2, report), both.c2, "synthesising c2", "afm-design-c2"
-        ) as c2:
-            c1_progress = both.c1_relaying(c2)
-            docs["c1"], ctls["c1"] = synthesis("c1", workers - workers // 2, c1_progress)
-            # the baseline needs neither controller: this process makes it while c2's may still be searching
+        baseline_claim = multiprocessing.get_context("fork").Lock()  # taken once, by the first to be done
+
+        def then_baseline(name: str, scoring: int, report: Progress):
+            out = synthesis(name, scoring, report)
+            if not baseline_claim.acquire(block=False):
+                if name == "c1":  # the force PID needs python-control (1 s to import): while c2's process works
+                    importlib.import_module("control")
+                return (*out, None)
             if spec.hinf.enabled:
-                c1_progress(spans["c1"][1], "H-infinity baseline, beside the synthesis of c2")
-            hinf = hinf_baseline(spec, nominals["c2"], grid, impl_dt)
-            docs["c2"], ctls["c2"] = c2.result()
+                report(spans[name][1], f"H-infinity baseline, beside the synthesis of {'c2' if name == 'c1' else 'c1'}")
+            return (*out, hinf_baseline(spec, nominals["c2"], grid, impl_dt))
+
+        with forked_call(
+            lambda report: then_baseline("c2", workers // 2, report), both.c2, "synthesising c2", "afm-design-c2"
+        ) as c2:
+            docs["c1"], ctls["c1"], hinf = then_baseline("c1", workers - workers // 2, both.c1_relaying(c2))
+            docs["c2"], ctls["c2"], c2_baseline = c2.result()
+            hinf = hinf or c2_baseline
     else:
         for name in ("c1", "c2"):
             docs[name], ctls[name] = synthesis(name, workers, progress)

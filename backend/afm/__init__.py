@@ -77,7 +77,7 @@ def synthesise(spec: str | DesignSpec = "paper", *, workers: int = 1) -> HybridC
 
     Examples
     --------
-    The paper preset (6-8 s in one process, 3.5-4 s with ``workers=2`` on two cores), saved where ``afm serve`` or
+    The paper preset (5-7 s in one process, 3-3.6 s with ``workers=2`` on two cores), saved where ``afm serve`` or
     ``afm design --out`` would read it::
 
         hybrid = afm.synthesise("paper")

@@ -126,7 +126,7 @@ class Settings:
         in the store, 230 MB of CSV).
     job_time_limit_s : float
         Wall time a design job may run; then it is stopped and failed
-        saying so (the paper preset takes 6-8 s in one process).
+        saying so (the paper preset takes 5-7 s in one process).
     design_workers : int
         Processes scoring a design job's candidates, at the job's low
         priority (with 2 or more, c2 is synthesised in one of them beside

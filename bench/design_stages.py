@@ -20,6 +20,8 @@ import afm.synthesis.robustify as rb
 from afm.design import load_preset, run_design
 
 SECONDS: collections.Counter = collections.Counter()
+#: whether the step analyses are those of a generation on the nominal model (Objective._steps_together)
+TOGETHER = [False]
 CALLS: collections.Counter = collections.Counter()
 
 
@@ -58,8 +60,21 @@ def _per_candidate(label, fn):
 def main() -> None:
     for name in ("controllers_poles", "compensators_are_stable", "stack_closed_loops", "check_specs"):
         setattr(rb, name, _timed(name, getattr(rb, name)))
-    # a candidate's steps, by the models analysed: all of them, or the first robustify.STEP_SCREEN and then the others
-    rb.step_analysis = _timed_by_result(lambda an: f"step_analysis of {an.n_models} loop(s)", rb.step_analysis)
+    # a candidate's steps, by the models analysed: all of them, or the first robustify.STEP_SCREEN and then the others;
+    # and those of a generation on the nominal model (the first synthesis), analysed together
+    together = rb.Objective._steps_together
+
+    def steps_together(self, built, on):
+        TOGETHER[0] = True
+        try:
+            return together(self, built, on)
+        finally:
+            TOGETHER[0] = False
+
+    rb.Objective._steps_together = steps_together
+    rb.step_analysis = _timed_by_result(
+        lambda an: "step_analysis of a generation's loops on one model" if TOGETHER[0]
+        else f"step_analysis on {an.n_models} model(s)", rb.step_analysis)  # fmt: skip
     # a stability check of a candidate, stopped early or not (Objective._screen), by its stage and loops
     rb.Objective._screen = _timed(lambda self, key, stage, loops, *a: f"stability check: {key}, {len(loops)} loops",
                                   rb.Objective._screen)  # fmt: skip

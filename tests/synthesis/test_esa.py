@@ -155,8 +155,10 @@ def test_a_design_from_poles_refuses_what_the_step_by_step_design_refuses(nomina
 
 
 def _designed_alone(candidate, direct_feedthrough):
+    """The candidate designed step by step: its observer blocks one by one, then its gains (esa_controller)."""
+    assignments, observers = candidate
     try:
-        return esa_design(*candidate, "c", direct_feedthrough)
+        return esa_controller(assignments, [modal_observer(m, p) for m, p in observers], "c", direct_feedthrough)
     except DESIGN_ERRORS as exc:
         return exc
 
@@ -207,11 +209,12 @@ def test_candidates_designed_together_are_those_designed_alone_to_the_last_bit(g
     ]
     candidates.insert(5, candidates.pop())  # each result in its candidate's place
     by_itself = []
-    monkeypatch.setattr(esa, "esa_design", lambda *args: by_itself.append(args) or esa_design(*args))
+    monkeypatch.setattr(esa, "esa_controller", lambda *args: by_itself.append(args) or esa_controller(*args))
     together = esa_designs(candidates, "c", direct_feedthrough)
     monkeypatch.undo()
     alone = [_designed_alone(c, direct_feedthrough) for c in candidates]
-    # the 24 of the two structures designed together, the 6 others alone (where the error met first is named)
-    assert len(by_itself) == 6
+    # the 24 of the two structures designed together, the 6 others step by step, where the error met first is
+    # named (the repeated observer pole by modal_observer, before esa_controller)
+    assert len(by_itself) == 5
     assert all(_same_design(a, b) for a, b in zip(together, alone, strict=True))
     assert sum(isinstance(a, Exception) for a in alone) == 5 and alone[5][1].dropped  # each path was taken

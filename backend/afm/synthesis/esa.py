@@ -72,25 +72,11 @@ def _solve_shifted(shifts: np.ndarray, M: np.ndarray, b: np.ndarray) -> np.ndarr
 
     Raises ``np.linalg.LinAlgError`` when one of them is singular (the caller says which).
     """
-    return _solve_shifted_groups([(shifts, M, b)])[0]
-
-
-def _solve_shifted_groups(groups: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> list[np.ndarray]:
-    """:func:`_solve_shifted` of each ``(shifts, M, b)`` (every ``M`` n x n), all of them in one stacked call.
-
-    The same numbers as a call per group, without numpy's per-call overhead: a candidate of a design's
-    search solves the rows of its observers and the admissible vectors of its assignments at once.
-    """
-    n = groups[0][1].shape[0]
-    stack = np.concatenate([shifts[:, None, None] * np.eye(n) - M for shifts, M, _ in groups])
-    rhs = np.empty((stack.shape[0], n, 1), dtype=complex)
-    bounds, start = [], 0
-    for shifts, _, b in groups:
-        rhs[start : start + shifts.size, :, 0] = b
-        bounds.append((start, start + shifts.size))
-        start += shifts.size
-    x = np.linalg.solve(stack, rhs)[..., 0]
-    return [x[a:b] for a, b in bounds]
+    n = M.shape[0]
+    stack = shifts[:, None, None] * np.eye(n) - M
+    rhs = np.empty((shifts.size, n, 1), dtype=complex)
+    rhs[:, :, 0] = b
+    return np.linalg.solve(stack, rhs)[..., 0]
 
 
 @dataclass(frozen=True)
@@ -479,9 +465,8 @@ def esa_design(
 ) -> tuple[Controller, GainSolution, ObserverBank]:
     """:func:`esa_controller` with observers designed on ``(model, poles)`` (:func:`modal_observer`).
 
-    The same controller, with the rows of every observer and the admissible vectors of every
-    assignment solved in one stacked call, and the observer systems of the constraints in another
-    (LAPACK solves each system of a stack as alone): a design's search builds some 6,000 candidates.
+    The same controller to the last bit: :func:`esa_designs` of this one candidate (each kind of
+    system solved in one stacked call; LAPACK solves each system of a stack as alone).
 
     Parameters
     ----------
@@ -501,25 +486,10 @@ def esa_design(
     SpecError
         As :func:`modal_observer` and :func:`solve_gains` (or ``np.linalg.LinAlgError``).
     """
-
-    def step_by_step():  # model by model, as esa_controller's callers do: also what names a singular system
-        return esa_controller(assignments, [modal_observer(m, p) for m, p in observers], name, direct_feedthrough)
-
-    designs = [(model, _observer_poles(model, poles)) for model, poles in observers]
-    lams = [_assigned_poles(a.poles) for a in assignments]
-    groups = [(np.array(ps), model.A.T, model.C[0]) for model, ps in designs if ps]
-    groups += [(np.array(ls), a.model.A, a.model.B[:, 0]) for a, ls in zip(assignments, lams, strict=True) if ls]
-    if not groups or len({M.shape for _, M, _ in groups}) > 1 or not all(lams):
-        return step_by_step()
-    try:
-        solved = iter(_solve_shifted_groups(groups))
-    except np.linalg.LinAlgError:  # the system of a plant pole
-        return step_by_step()
-    blocks = [_observer_block(model, ps, next(solved)) for model, ps in designs if ps]
-    bank = ObserverBank.of(blocks)
-    parts = [(a.model, ls, next(solved)) for a, ls in zip(assignments, lams, strict=True)]
-    sol = _gains(assignments, _constraint_columns(parts, bank), direct_feedthrough, SIMILARITY_TOL)
-    return realise_controller(sol.K, bank, name), sol, bank
+    design = esa_designs([(assignments, observers)], name, direct_feedthrough)[0]
+    if isinstance(design, Exception):
+        raise design
+    return design
 
 
 #: what a candidate's design may raise for its poles (a search scores it as invalid)
@@ -539,8 +509,9 @@ def esa_designs(
     same real and complex poles in the same places) are designed together, each step one call on the
     stack of them all: element by element as alone, and LAPACK's solves and SVDs on each matrix of a
     stack as alone; the dot products stay one per pole. A candidate that needs a path of its own
-    (a singular system, a quasi-similar constraint dropped, fewer independent constraints than
-    gains) is designed alone by :func:`esa_design`.
+    (refused poles, a singular system, a quasi-similar constraint dropped, fewer independent
+    constraints than gains) is designed step by step, as :func:`esa_controller` from
+    :func:`modal_observer` blocks (the same numbers, and the error met first named).
 
     Parameters
     ----------
@@ -553,7 +524,7 @@ def esa_designs(
     -------
     list
         Per candidate, in order: ``(Controller, GainSolution, ObserverBank)``, or the exception of
-        :data:`DESIGN_ERRORS` that :func:`esa_design` raises for it.
+        :data:`DESIGN_ERRORS` that designing it raises.
     """
     out: list = [None] * len(candidates)
     together: dict[tuple, list[tuple[int, list, list]]] = {}
@@ -563,7 +534,7 @@ def esa_designs(
             designs = [(model, [_as_pole(p) for p in poles]) for model, poles in observers]
             lams = [_assigned_poles(a.poles) for a in assignments]
         except DESIGN_ERRORS:
-            alone.append(i)  # esa_design raises the error it meets first
+            alone.append(i)  # designed step by step, which names the error it meets first
             continue
         structure = (
             tuple((id(model), tuple(p.imag != 0 for p in ps)) for model, ps in designs),
@@ -572,9 +543,10 @@ def esa_designs(
         together.setdefault(structure, []).append((i, designs, lams))
     for members in together.values():
         alone += _design_together(candidates, members, name, direct_feedthrough, out)
-    for i in alone:
+    for i in alone:  # model by model, as esa_controller's callers do: it names the error it meets first
+        assignments, observers = candidates[i]
         try:
-            out[i] = esa_design(*candidates[i], name, direct_feedthrough)
+            out[i] = esa_controller(assignments, [modal_observer(m, p) for m, p in observers], name, direct_feedthrough)
         except DESIGN_ERRORS as exc:
             out[i] = exc
     return out
@@ -599,7 +571,7 @@ def _design_together(
     systems = [(model.A.T, model.C[0]) for model, k, _ in blocks for _ in range(k)]
     systems += [(a.model.A, a.model.B[:, 0]) for a, ls in zip(assignments, lams, strict=True) for _ in ls]
     if not blocks or not all(lams) or len({M.shape for M, _ in systems}) > 1:
-        return index  # esa_design's own paths (no observer, no pole to assign, models of different orders)
+        return index  # step by step (no observer, no pole to assign, models of different orders)
     # 0. no pole equal to another it must differ from (:func:`_observer_poles`, :func:`_constraint_columns`):
     # those that may be go alone, where the one found first is named
     shifts = np.array([[p for _, ps in d for p in ps] + [lam for ls in lm for lam in ls] for _, d, lm in members])
@@ -640,7 +612,7 @@ def _design_checked(
     rhs[..., 0] = np.array([b for _, b in systems])
     try:
         x = np.linalg.solve(stack.reshape(-1, n, n), rhs.reshape(-1, n, 1)).reshape(c, len(systems), n)
-    except np.linalg.LinAlgError:  # the system of a plant pole: esa_design names it
+    except np.linalg.LinAlgError:  # the system of a plant pole: the step-by-step design names it
         return index
     # 2. the observer blocks (eqs. 7, 17) and their bank
     parts, start, row = [], 0, 0
